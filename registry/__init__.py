@@ -1,0 +1,27 @@
+"""A generic, torch-free component registry validated by pydantic, with entry-point plugins."""
+
+from .config import Component, ConfigModel, deep_merge, to_dict
+from .errors import (
+    ConfigError,
+    DuplicateEntryError,
+    PluginLoadError,
+    RegistryError,
+    UnknownEntryError,
+)
+from .plugins import PluginInfo
+from .registry import Entry, Registry
+
+__all__ = [
+    "Component",
+    "ConfigError",
+    "ConfigModel",
+    "DuplicateEntryError",
+    "Entry",
+    "PluginInfo",
+    "PluginLoadError",
+    "Registry",
+    "RegistryError",
+    "UnknownEntryError",
+    "deep_merge",
+    "to_dict",
+]

@@ -1,0 +1,157 @@
+"""Config models: pydantic v2 with extra="forbid", nested component configs, paths in every error."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import TYPE_CHECKING, Annotated, Any
+
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    PrivateAttr,
+    SerializeAsAny,
+    ValidationError,
+    WithJsonSchema,
+)
+
+from .errors import ConfigError, RegistryError, suggest
+
+if TYPE_CHECKING:
+    from .registry import Registry
+
+
+class ConfigModel(BaseModel):
+    """Base of every config: unknown keys are errors, values are immutable, assignment re-validates."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+    _type: str | None = PrivateAttr(default=None)
+
+    @property
+    def type_name(self) -> str | None:
+        """The registry entry this config was validated for, if any."""
+        return self._type
+
+
+class _ComponentMarker:
+    """Metadata on a field whose value is the config of a component from another registry."""
+
+    def __init__(self, registry: Registry) -> None:
+        self.registry = registry
+
+    def validate(self, value: Any) -> Any:
+        try:
+            return self.registry.validate(value)
+        except RegistryError as exc:  # pydantic attaches the field path to ValueErrors
+            raise ValueError(str(exc)) from None
+
+
+class Component:
+    """`Component[BACKBONES]` annotates a field holding a nested component config built by BACKBONES."""
+
+    def __class_getitem__(cls, registry: Registry) -> Any:
+        marker = _ComponentMarker(registry)
+        schema = {
+            "type": "object",
+            "description": f"a {registry.kind} component config: {{'type': <name>, ...}}",
+            "properties": {"type": {"type": "string"}},
+            "required": ["type"],
+        }
+        return Annotated[
+            SerializeAsAny[ConfigModel], BeforeValidator(marker.validate), WithJsonSchema(schema), marker
+        ]
+
+
+def component_fields(model: type[BaseModel]) -> dict[str, Registry]:
+    """Field name -> registry for each nested component field of a config model."""
+    out = {}
+    for name, info in model.model_fields.items():
+        for meta in info.metadata:
+            if isinstance(meta, _ComponentMarker):
+                out[name] = meta.registry
+    return out
+
+
+def _fields_at(model: type[BaseModel], loc: tuple[Any, ...]) -> list[str]:
+    """Valid field names of the (nested) model reached by following `loc` from `model`."""
+    current: Any = model
+    for part in loc:
+        if not (isinstance(current, type) and issubclass(current, BaseModel)):
+            return []
+        info = current.model_fields.get(part) if isinstance(part, str) else None
+        if info is None:
+            return []
+        current = info.annotation
+    if isinstance(current, type) and issubclass(current, BaseModel):
+        return list(current.model_fields)
+    return []
+
+
+def pydantic_issues(exc: ValidationError, model: type[BaseModel], path: str) -> list[tuple[str, str]]:
+    """Turn a pydantic ValidationError into (dotted path, message) pairs with close-match hints."""
+    issues = []
+    for err in exc.errors(include_url=False):
+        loc = tuple(err["loc"])
+        dotted = ".".join([path, *(str(p) for p in loc)]) if path else ".".join(str(p) for p in loc)
+        if err["type"] == "extra_forbidden":
+            key = str(loc[-1])
+            msg = f"unknown key {key!r}{suggest(key, _fields_at(model, loc[:-1]))}"
+        else:
+            msg = err["msg"]
+            if err["type"] not in ("missing",) and "input" in err:
+                msg += f" (got {err['input']!r})"
+        issues.append((dotted, msg))
+    return issues
+
+
+def validate_entry_config(
+    model: type[ConfigModel], data: Mapping[str, Any], path: str, type_name: str
+) -> ConfigModel:
+    """Validate `data` (no `type` key) against `model`; nested components first, so their paths are exact."""
+    values = dict(data)
+    issues: list[tuple[str, str]] = []
+    for field, registry in component_fields(model).items():
+        if field in values and not isinstance(values[field], ConfigModel):
+            try:
+                values[field] = registry.validate(values[field], path=f"{path}.{field}")
+            except ConfigError as exc:
+                issues.extend(exc.issues)
+                values.pop(field)
+            except RegistryError as exc:  # unknown component type: the message carries its path
+                issues.append(("", str(exc)))
+                values.pop(field)
+    try:
+        instance = model.model_validate(values)
+    except ValidationError as exc:
+        issues.extend(pydantic_issues(exc, model, path))
+        instance = None
+    if issues:
+        raise ConfigError(issues)
+    instance._type = type_name
+    return instance
+
+
+def to_dict(cfg: ConfigModel) -> dict[str, Any]:
+    """The full config as plain JSON-able data, `type` keys included for every component."""
+    data = cfg.model_dump(mode="json")
+    for field in component_fields(type(cfg)):
+        value = getattr(cfg, field)
+        if isinstance(value, ConfigModel):
+            data[field] = to_dict(value)
+    if cfg.type_name is not None:
+        data = {"type": cfg.type_name, **data}
+    return data
+
+
+def deep_merge(base: Mapping[str, Any], override: Mapping[str, Any]) -> dict[str, Any]:
+    """`override` on top of `base`, recursing into dicts; a nested dict that changes `type` replaces."""
+    out = dict(base)
+    for key, value in override.items():
+        old = out.get(key)
+        same_type = not (isinstance(value, Mapping) and "type" in value and isinstance(old, Mapping)
+                         and old.get("type") != value["type"])
+        if isinstance(value, Mapping) and isinstance(old, Mapping) and same_type:
+            out[key] = deep_merge(old, value)
+        else:
+            out[key] = value
+    return out

@@ -1,0 +1,206 @@
+"""A registry of named, config-validated builders, with lazy entry-point plugins."""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import fnmatch
+import inspect
+import typing
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from .config import ConfigModel, deep_merge, to_dict, validate_entry_config
+from .errors import ConfigError, DuplicateEntryError, PluginLoadError, RegistryError, UnknownEntryError, suggest
+from .plugins import PluginIndex, PluginInfo
+
+
+@dataclass
+class Entry:
+    """A registered builder: `builder(config_instance) -> object`, its config model and metadata."""
+
+    name: str
+    builder: Callable[[Any], Any]
+    config: type[ConfigModel]
+    summary: str = ""
+    presets: dict[str, dict[str, Any]] = field(default_factory=dict)
+    source: str | None = None  # distribution name; resolved lazily for built-ins
+    version: str | None = None
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.config, type) and issubclass(self.config, ConfigModel)):
+            raise RegistryError(f"entry {self.name!r}: config must be a ConfigModel subclass, got {self.config!r}")
+        if not self.summary:
+            doc = inspect.getdoc(self.builder) or ""
+            self.summary = doc.splitlines()[0] if doc else ""
+
+    @property
+    def origin(self) -> str:
+        """module:qualname of the builder, to name it in errors."""
+        return f"{self.builder.__module__}:{getattr(self.builder, '__qualname__', self.builder)}"
+
+    @classmethod
+    def from_builder(cls, name: str, builder: Callable[..., Any], **meta: Any) -> Entry:
+        """An entry whose config model is the annotation of the builder's first parameter."""
+        params = list(inspect.signature(builder).parameters.values())
+        hints = typing.get_type_hints(builder) if params else {}
+        config = hints.get(params[0].name) if params else None
+        if not (isinstance(config, type) and issubclass(config, ConfigModel)):
+            raise RegistryError(
+                f"builder {name!r} must take one parameter annotated with a ConfigModel subclass"
+            )
+        return cls(name=name, builder=builder, config=config, **meta)
+
+
+class Registry:
+    """Named entries of one kind (models, backbones, ...). Nothing is imported from config strings."""
+
+    def __init__(self, kind: str, entry_point_group: str | None = None) -> None:
+        self.kind = kind
+        self._entries: dict[str, Entry] = {}
+        self._plugins = PluginIndex(entry_point_group) if entry_point_group else None
+
+    # -- registration -------------------------------------------------------------------------
+    def register(
+        self,
+        name: str,
+        *,
+        config: type[ConfigModel],
+        summary: str = "",
+        presets: Mapping[str, Mapping[str, Any]] | None = None,
+        override: bool = False,
+    ) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+        """Decorator: register `builder(config) -> object` under `name`."""
+
+        def decorator(builder: Callable[..., Any]) -> Callable[..., Any]:
+            entry = Entry(name, builder, config, summary, {k: dict(v) for k, v in (presets or {}).items()})
+            self.add(entry, override=override)
+            return builder
+
+        return decorator
+
+    def add(self, entry: Entry, override: bool = False) -> None:
+        """Add an entry. The same builder and config again is a no-op; another object needs override."""
+        old = self._entries.get(entry.name)
+        if old is not None and not override:
+            if old.builder is entry.builder and old.config is entry.config:
+                return
+            raise DuplicateEntryError(
+                f"{self.kind} {entry.name!r} is already registered by {old.origin}; "
+                f"{entry.origin} cannot take the name (pass override=True to replace it)"
+            )
+        self._entries[entry.name] = entry
+
+    # -- lookup -------------------------------------------------------------------------------
+    def list(self, pattern: str | None = None) -> list[str]:
+        """Sorted names (built-ins and plugins, plugins not imported), filtered by an fnmatch pattern."""
+        names = set(self._entries)
+        if self._plugins is not None:
+            names |= set(self._plugins.names())
+        ordered = sorted(names)
+        return [n for n in ordered if fnmatch.fnmatchcase(n, pattern)] if pattern else ordered
+
+    def __contains__(self, name: object) -> bool:
+        return isinstance(name, str) and name in self.list()
+
+    def get(self, name: str, path: str = "") -> Entry:
+        """The entry called `name`, loading its plugin on first use."""
+        plugin = self._plugins.info(name) if self._plugins is not None else None
+        if name in self._entries:
+            if plugin is not None:
+                raise DuplicateEntryError(
+                    f"plugin {name!r} from distribution {plugin.distribution!r} clashes with the built-in "
+                    f"{self.kind} {name!r} ({self._entries[name].origin}); rename or uninstall the plugin"
+                )
+            return self._entries[name]
+        if plugin is not None:
+            return self._plugins.load(name, self._entry_from_plugin)
+        raise UnknownEntryError(self.kind, name, self.list(), path)
+
+    def _entry_from_plugin(self, info: PluginInfo, obj: Any) -> Entry:
+        if isinstance(obj, Entry):
+            entry = copy.copy(obj)
+            entry.name = info.name
+        elif callable(obj):
+            entry = Entry.from_builder(info.name, obj)
+        else:
+            raise PluginLoadError(info.name, info.distribution, info.value,
+                                  TypeError(f"entry point must name an Entry or a builder, got {type(obj).__name__}"))
+        entry.source, entry.version = info.distribution, info.version
+        return entry
+
+    def plugins(self) -> list[PluginInfo]:
+        """What the entry-point group offers, with load errors and clashes, without importing anything new."""
+        if self._plugins is None:
+            return []
+        infos = self._plugins.infos()
+        for info in infos:
+            if info.name in self._entries and info.error is None:
+                info.error = f"name clashes with the built-in {self.kind} {info.name!r}"
+        return infos
+
+    def refresh(self) -> None:
+        """Forget the cached entry points (tests install plugins at run time)."""
+        if self._plugins is not None:
+            self._plugins.refresh()
+
+    def describe(self, name: str) -> dict[str, Any]:
+        """Summary, source distribution and version, presets and the config's JSON schema."""
+        entry = self.get(name)
+        source, version = entry.source, entry.version
+        if source is None:
+            from .plugins import distribution_of
+
+            source, version = distribution_of(entry.builder.__module__)
+        return {
+            "name": entry.name,
+            "kind": self.kind,
+            "summary": entry.summary,
+            "source": source,
+            "version": version,
+            "builder": entry.origin,
+            "presets": sorted(entry.presets),
+            "schema": entry.config.model_json_schema(),
+        }
+
+    # -- configs and building -----------------------------------------------------------------
+    def validate(self, cfg: Mapping[str, Any] | ConfigModel, path: str | None = None) -> ConfigModel:
+        """Validate a config dict naming its entry with `type`; the caller's dict is never mutated."""
+        path = self.kind if path is None else path
+        if isinstance(cfg, ConfigModel):
+            if cfg.type_name is None or cfg.type_name not in self.list():
+                raise ConfigError([(path, f"config object is not a validated {self.kind} config")])
+            return cfg
+        if not isinstance(cfg, Mapping):
+            raise ConfigError([(path, f"expected a mapping with a 'type' key, got {type(cfg).__name__}")])
+        data = dict(cfg)
+        type_name = data.pop("type", None)
+        if not isinstance(type_name, str):
+            keys = suggest("type", [k for k in data if isinstance(k, str)])
+            raise ConfigError([(path, f"missing the 'type' key naming a {self.kind}{keys}")])
+        entry = self.get(type_name, path=f"{path}.type")
+        return validate_entry_config(entry.config, copy.deepcopy(data), path, type_name)
+
+    def build(self, cfg: Mapping[str, Any] | ConfigModel) -> Any:
+        """Validate, then build. The object gets `.config`, the full config with defaults filled in."""
+        validated = self.validate(cfg)
+        obj = self.get(validated.type_name).builder(validated)
+        with contextlib.suppress(AttributeError):  # objects that refuse attributes keep no config
+            obj.config = to_dict(validated)
+        return obj
+
+    def default_config(self, name: str) -> dict[str, Any]:
+        """The full default config of an entry as a plain dict."""
+        return to_dict(self.validate({"type": name}))
+
+    def preset_config(self, name: str, preset: str) -> dict[str, Any]:
+        """The full config of a named preset: its overrides on top of the defaults, validated."""
+        entry = self.get(name)
+        if preset not in entry.presets:
+            raise UnknownEntryError(f"{name} preset", preset, entry.presets)
+        merged = deep_merge(self.default_config(name), entry.presets[preset])
+        return to_dict(self.validate(merged))
+
+    def __repr__(self) -> str:
+        return f"Registry({self.kind!r}, {len(self._entries)} built-in entries)"

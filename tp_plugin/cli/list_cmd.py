@@ -1,0 +1,60 @@
+"""`tp list`: registered models (built-ins and plugins), or every component registry."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+from tp_plugin import registries
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser("list", help="list registered models and components")
+    p.add_argument("pattern", nargs="?", default=None, help="fnmatch pattern, e.g. 'time*'")
+    p.add_argument("--all", action="store_true", help="every component registry, not only models")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.set_defaults(func=run)
+
+
+def _rows(reg: Any, pattern: str | None) -> list[dict[str, Any]]:
+    plugins = {p.name: p for p in reg.plugins()}
+    rows = []
+    for name in reg.list(pattern):
+        plugin = plugins.get(name)
+        if plugin is not None:
+            rows.append({"name": name, "source": plugin.distribution, "version": plugin.version,
+                         "summary": "", "presets": [], "plugin": True, "error": plugin.error})
+            continue
+        entry = reg.get(name)
+        rows.append({"name": name, "source": "tp-plugin" if entry.source is None else entry.source,
+                     "version": entry.version, "summary": entry.summary, "presets": sorted(entry.presets),
+                     "plugin": False, "error": None})
+    return rows
+
+
+def run(args: argparse.Namespace) -> int:
+    registries.load_builtins()
+    chosen = {"model": registries.MODELS}
+    if args.all:
+        chosen = {r.kind: r for r in (registries.MODELS, registries.ENCODERS, registries.BACKBONES,
+                                      registries.MEMORY, registries.MOTION, registries.HEADS,
+                                      registries.DATASETS)}
+    table = {kind: _rows(reg, args.pattern) for kind, reg in chosen.items()}
+    if args.json:
+        print(json.dumps(table if args.all else table["model"], indent=2))
+        return 0
+    for kind, rows in table.items():
+        print(f"{kind}s:")
+        if not rows:
+            print("  (none)")
+        for row in rows:
+            tag = f"plugin from {row['source']} {row['version']}" if row["plugin"] else "built-in"
+            presets = f" [presets: {', '.join(row['presets'])}]" if row["presets"] else ""
+            line = f"  {row['name']:<24} {tag}{presets}"
+            if row["summary"]:
+                line += f"  {row['summary']}"
+            if row["error"]:
+                line += f"  ERROR: {row['error']}"
+            print(line)
+    return 0

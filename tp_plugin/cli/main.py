@@ -1,0 +1,59 @@
+"""`tp`: the command line. Each subcommand is a module of this package with register() and run()."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from registry import RegistryError
+from tp_plugin import __version__
+
+from .errors import CLIError
+
+COMMANDS = (
+    "list_cmd",
+    "show",
+    "build",
+)
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports usage errors as one line and exits 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def make_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="tp", description="TimePillars model zoo: build, export, lint, run, evaluate.")
+    parser.add_argument("--version", action="version", version=f"tp-plugin {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    for name in COMMANDS:
+        importlib.import_module(f"tp_plugin.cli.{name}").register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = make_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "func", None) is None:
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except CLIError as exc:
+        print(f"tp {args.command}: error: {exc}", file=sys.stderr)
+        return exc.code
+    except RegistryError as exc:
+        print(f"tp {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"tp {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

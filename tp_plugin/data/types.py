@@ -1,0 +1,129 @@
+"""Typed containers shared by the whole pipeline: scans, boxes, frames, sequences and the BEV grid.
+
+Frames follow ZOD's ego convention: x forward, y left, z up, metres; yaw in radians about +z,
+0 along +x. Poses are 4x4 float64 matrices mapping ego coordinates into a world frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+CLASS_NAMES: tuple[str, ...] = ("Vehicle", "VulnerableVehicle", "Pedestrian")
+"""Evaluated classes; class id i means CLASS_NAMES[i]. Head channel 0 is background, channel i+1 is class i."""
+
+
+def class_id(name: str) -> int:
+    """Class id for a class name, with a clear error naming the valid names."""
+    try:
+        return CLASS_NAMES.index(name)
+    except ValueError:
+        raise ValueError(f"unknown class {name!r}; valid classes: {', '.join(CLASS_NAMES)}") from None
+
+
+@dataclass
+class Scan:
+    """One LiDAR sweep: points (N, D) float32 with columns x, y, z, intensity[, extra...] in the ego frame."""
+
+    points: np.ndarray
+    timestamp: float
+    pose: np.ndarray  # (4, 4) float64, world <- ego
+
+    def __post_init__(self) -> None:
+        self.points = np.asarray(self.points, dtype=np.float32)
+        self.pose = np.asarray(self.pose, dtype=np.float64)
+        if self.points.ndim != 2 or self.points.shape[1] < 4:
+            raise ValueError(f"Scan.points must have shape (N, >=4), got {self.points.shape}")
+        if self.pose.shape != (4, 4):
+            raise ValueError(f"Scan.pose must have shape (4, 4), got {self.pose.shape}")
+
+
+@dataclass
+class Boxes:
+    """M 3D boxes in one frame. `score` is set for predictions, None for ground truth."""
+
+    center: np.ndarray  # (M, 3) float64: x, y, z of the box centre
+    size: np.ndarray  # (M, 3) float64: length (along heading), width, height
+    yaw: np.ndarray  # (M,) float64
+    label: np.ndarray  # (M,) int64 class id into CLASS_NAMES
+    ignore: np.ndarray | None = None  # (M,) bool
+    track_id: np.ndarray | None = None  # (M,) int64, -1 when unknown
+    score: np.ndarray | None = None  # (M,) float64, predictions only
+
+    def __post_init__(self) -> None:
+        self.center = np.asarray(self.center, dtype=np.float64).reshape(-1, 3)
+        m = len(self.center)
+        self.size = np.asarray(self.size, dtype=np.float64).reshape(m, 3)
+        self.yaw = np.asarray(self.yaw, dtype=np.float64).reshape(m)
+        self.label = np.asarray(self.label, dtype=np.int64).reshape(m)
+        self.ignore = (
+            np.zeros(m, dtype=bool) if self.ignore is None else np.asarray(self.ignore, bool).reshape(m)
+        )
+        self.track_id = (
+            np.full(m, -1, dtype=np.int64)
+            if self.track_id is None
+            else np.asarray(self.track_id, np.int64).reshape(m)
+        )
+        if self.score is not None:
+            self.score = np.asarray(self.score, dtype=np.float64).reshape(m)
+
+    def __len__(self) -> int:
+        return len(self.center)
+
+    @classmethod
+    def empty(cls, with_score: bool = False) -> Boxes:
+        return cls(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int64),
+                   score=np.zeros(0) if with_score else None)
+
+    def select(self, mask: np.ndarray) -> Boxes:
+        """The subset picked by a boolean mask or an index array."""
+        return Boxes(
+            self.center[mask], self.size[mask], self.yaw[mask], self.label[mask],
+            self.ignore[mask], self.track_id[mask], None if self.score is None else self.score[mask],
+        )
+
+
+@dataclass
+class Frame:
+    """An annotated keyframe: its scan, up to K past scans (newest first) and the keyframe's boxes."""
+
+    key: Scan
+    past: list[Scan] = field(default_factory=list)
+    boxes: Boxes = field(default_factory=Boxes.empty)
+    frame_id: str = ""
+
+
+@dataclass
+class Sequence:
+    """Consecutive scans of one drive, oldest first, with boxes where annotated (None elsewhere)."""
+
+    scans: list[Scan]
+    boxes: list[Boxes | None]
+    sequence_id: str = ""
+
+    def __post_init__(self) -> None:
+        if len(self.scans) != len(self.boxes):
+            raise ValueError(f"Sequence has {len(self.scans)} scans but {len(self.boxes)} box entries")
+
+
+@dataclass(frozen=True)
+class BevGrid:
+    """The pillar grid: x (length, L cells) by y (width, W cells). Index i along x, j along y."""
+
+    x_range: tuple[float, float] = (0.0, 120.0)
+    y_range: tuple[float, float] = (-40.0, 40.0)
+    z_range: tuple[float, float] = (-3.0, 5.0)
+    cell_size: float = 0.2
+
+    @property
+    def nx(self) -> int:
+        return round((self.x_range[1] - self.x_range[0]) / self.cell_size)
+
+    @property
+    def ny(self) -> int:
+        return round((self.y_range[1] - self.y_range[0]) / self.cell_size)
+
+    def downsampled(self, stride: int) -> BevGrid:
+        """The same extent with cells `stride` times larger (the head's output grid)."""
+        return BevGrid(self.x_range, self.y_range, self.z_range, self.cell_size * stride)

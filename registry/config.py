@@ -98,8 +98,10 @@ def pydantic_issues(exc: ValidationError, model: type[BaseModel], path: str) -> 
             msg = f"unknown key {key!r}{suggest(key, _fields_at(model, loc[:-1]))}"
         else:
             msg = err["msg"]
-            if err["type"] not in ("missing",) and "input" in err:
-                msg += f" (got {err['input']!r})"
+            shown = repr(err.get("input"))
+            if err["type"] != "missing" and "input" in err and not isinstance(err["input"], Mapping) \
+                    and len(shown) <= 80:
+                msg += f" (got {shown})"
         issues.append((dotted, msg))
     return issues
 

@@ -1,0 +1,190 @@
+"""`tp eval`: ZOD / nuScenes-style metrics of predictions against ground truth.
+
+Two modes: ``--gt GT.jsonl --pred PRED.jsonl`` scores box files; ``--model M --checkpoint C
+--data synthetic`` runs the model over a registered dataset first (and can save both as JSONL).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+from tp_plugin.cli.errors import CLIError
+
+FILE_ARGS = ("gt", "pred")
+MODEL_ARGS = ("model", "checkpoint", "data")
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser(
+        "eval", help="evaluate detections against ground truth: NDS, mAP, ATE/ASE/AOE, range bins",
+        description="Prints a table shaped like the TimePillars paper's Tables 3 and 4 and optionally "
+                    "writes the metrics as JSON. Either score JSONL box files (--gt, --pred) or run a model "
+                    "on a dataset (--model, --checkpoint, --data). Box files hold one box per line: "
+                    '{"frame", "class", "x", "y", "z", "length", "width", "height", "yaw", "score"} '
+                    '(score for predictions only; ground truth may carry "ignore": true).')
+    files = p.add_argument_group("box files")
+    files.add_argument("--gt", type=Path, metavar="GT.jsonl", help="ground-truth boxes")
+    files.add_argument("--pred", type=Path, metavar="PRED.jsonl", help="predicted boxes with scores")
+    model = p.add_argument_group("model inference")
+    model.add_argument("--model", metavar="NAME", help="registered model (see `tp list`)")
+    model.add_argument("--preset", metavar="NAME", help="model preset, e.g. tiny or zod-120m")
+    model.add_argument("--checkpoint", type=Path, metavar="FILE", help="weights saved with torch.save")
+    model.add_argument("--data", metavar="NAME", help="registered dataset, e.g. synthetic")
+    model.add_argument("--data-preset", metavar="NAME", help="dataset preset, e.g. fast for synthetic")
+    model.add_argument("--split", default="val", help="dataset split (default val)")
+    model.add_argument("--frames", type=int, default=32, metavar="N", help="frames to evaluate (default 32)")
+    model.add_argument("--batch-size", type=int, default=1, metavar="B")
+    model.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    model.add_argument("--score-threshold", type=float, nargs="+", default=[0.3], metavar="S",
+                       help="one value, or one per class (Vehicle VulnerableVehicle Pedestrian)")
+    model.add_argument("--iou-threshold", type=float, default=0.2, metavar="T", help="NMS BEV IoU (default 0.2)")
+    model.add_argument("--max-candidates", type=int, default=4096, metavar="K",
+                       help="best-scoring cells per frame kept for NMS (default 4096)")
+    model.add_argument("--top-k", type=int, default=500, metavar="K", help="boxes kept per frame (default 500)")
+    model.add_argument("--save-gt", type=Path, metavar="GT.jsonl", help="write the ground truth used")
+    model.add_argument("--save-pred", type=Path, metavar="PRED.jsonl", help="write the predictions")
+    p.add_argument("--json", type=Path, default=None, metavar="OUT.json", help="also write the metrics as JSON")
+    p.add_argument("--max-range", type=float, default=250.0, metavar="M",
+                   help="evaluate boxes with 0 < BEV range <= M metres (default 250, as the ZOD devkit)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from tp_plugin.eval.metrics import EvalSettings, evaluate
+    from tp_plugin.eval.report import format_report, write_json
+
+    if not args.max_range > 0:
+        raise CLIError(f"--max-range must be > 0, got {args.max_range:g}")
+    for opt in ("json", "save_gt", "save_pred"):
+        target = getattr(args, opt, None)
+        if target is not None and not target.parent.is_dir():
+            raise CLIError(f"--{opt.replace('_', '-')}: folder {target.parent} does not exist")
+    model_mode = any(getattr(args, a, None) is not None for a in MODEL_ARGS)
+    gt, pred = _run_model(args) if model_mode else _read_files(args)
+    unmatched = [f for f in pred if f not in gt]
+    if pred and len(unmatched) == len(pred):
+        raise CLIError(f"no prediction frame appears in the ground truth (e.g. {unmatched[0]!r}): wrong files?")
+    try:
+        result = evaluate(gt, pred, EvalSettings(max_range=args.max_range))
+    except ValueError as exc:
+        raise CLIError(str(exc)) from None
+    print(format_report(result))
+    if unmatched:
+        print(f"note: {len(unmatched)} prediction frame(s) have no ground-truth boxes; their predictions "
+              "count as false positives", file=sys.stderr)
+    if args.json is not None:
+        try:
+            write_json(args.json, result)
+        except OSError as exc:
+            raise CLIError(f"--json: cannot write {args.json} ({exc.strerror or exc})") from None
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _read_files(args: argparse.Namespace) -> tuple[dict, dict]:
+    from tp_plugin.eval.jsonl import JsonlError, read_boxes_jsonl
+
+    missing = [f"--{a}" for a in FILE_ARGS if getattr(args, a) is None]
+    if missing:
+        raise CLIError(f"give --gt and --pred (missing {', '.join(missing)}), or --model, --checkpoint and --data")
+    try:
+        gt = read_boxes_jsonl(args.gt, "gt")
+        pred = read_boxes_jsonl(args.pred, "pred")
+    except JsonlError as exc:
+        raise CLIError(str(exc)) from None
+    if not gt:
+        raise CLIError(f"{args.gt}: no ground-truth boxes")
+    return gt, pred
+
+
+def _run_model(args: argparse.Namespace) -> tuple[dict, dict]:
+    import torch  # heavy: only for the model mode
+
+    from tp_plugin.eval.inference import CheckpointError, load_checkpoint, predict_frames, supports_inference
+    from tp_plugin.eval.jsonl import write_boxes_jsonl
+    from tp_plugin.postprocess.pipeline import PostprocessConfig
+
+    clash = [f"--{a}" for a in FILE_ARGS if getattr(args, a) is not None]
+    if clash:
+        raise CLIError(f"{', '.join(clash)} cannot be combined with --model/--checkpoint/--data")
+    missing = [f"--{a}" for a in MODEL_ARGS if getattr(args, a) is None]
+    if missing:
+        raise CLIError(f"model evaluation needs --model, --checkpoint and --data (missing {', '.join(missing)})")
+    if args.frames < 1 or args.batch_size < 1:
+        raise CLIError(f"--frames and --batch-size must be >= 1, got {args.frames} and {args.batch_size}")
+    try:
+        post = PostprocessConfig(score_threshold=tuple(args.score_threshold) if len(args.score_threshold) > 1
+                                 else args.score_threshold[0], iou_threshold=args.iou_threshold,
+                                 max_candidates=args.max_candidates, top_k=args.top_k)
+    except ValueError as exc:
+        raise CLIError(f"post-processing options: {_first_error(exc)}") from None
+    try:
+        device = torch.device(args.device)
+    except RuntimeError:
+        raise CLIError(f"--device: unknown torch device {args.device!r}") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise CLIError("--device cuda: no CUDA device is available")
+
+    model = _build_model(args)
+    if not supports_inference(model):
+        raise CLIError(f"model {args.model!r} is not a single-pass pillar detector; tp eval cannot run it yet")
+    try:
+        load_checkpoint(model, args.checkpoint)
+    except CheckpointError as exc:
+        raise CLIError(str(exc)) from None
+    dataset = _build_dataset(args, model)
+    count = min(args.frames, len(dataset))
+    print(f"running {args.model}{'/' + args.preset if args.preset else ''} on {count} {args.data} "
+          f"{args.split} frame(s) ...", file=sys.stderr)
+    gt, pred = predict_frames(model, (dataset[i] for i in range(count)), post, args.batch_size, device)
+    for target, boxes in ((args.save_gt, gt), (args.save_pred, pred)):
+        if target is not None:
+            write_boxes_jsonl(target, boxes)
+            print(f"wrote {target}")
+    return gt, pred
+
+
+def _build_model(args: argparse.Namespace) -> Any:
+    from registry import ConfigError, RegistryError
+    from tp_plugin import registries
+
+    registries.load_builtins()
+    try:
+        reg = registries.MODELS
+        cfg = reg.preset_config(args.model, args.preset) if args.preset else reg.default_config(args.model)
+        return reg.build(cfg)
+    except (RegistryError, ConfigError) as exc:
+        raise CLIError(_first_error(exc)) from None
+
+
+def _build_dataset(args: argparse.Namespace, model: Any) -> Any:
+    """The dataset, limited to the model's BEV grid where the dataset has x_range / y_range."""
+    import tp_plugin.data.synthetic  # noqa: F401  (registers the synthetic dataset)
+    from registry import ConfigError, RegistryError
+    from tp_plugin import registries
+
+    reg = registries.DATASETS
+    try:
+        cfg = reg.preset_config(args.data, args.data_preset) if args.data_preset else reg.default_config(args.data)
+        overrides = {"split": args.split, "num_frames": args.frames,
+                     "x_range": list(model.grid.x_range), "y_range": list(model.grid.y_range)}
+        cfg.update({k: v for k, v in overrides.items() if k in cfg})
+        return reg.build(cfg)
+    except (RegistryError, ConfigError) as exc:
+        raise CLIError(_first_error(exc)) from None
+
+
+def _first_error(exc: Exception) -> str:
+    """A one-line message, also for pydantic's multi-line validation errors."""
+    errors = getattr(exc, "errors", None)
+    if callable(errors):
+        try:
+            first = errors()[0]
+            where = ".".join(str(p) for p in first.get("loc", ()))
+            return f"{where}: {first['msg']}" if where else str(first["msg"])
+        except (KeyError, IndexError, TypeError):  # fall back to the text
+            pass
+    return " ".join(str(exc).split())

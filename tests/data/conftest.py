@@ -1,0 +1,24 @@
+"""Shared fixtures of the data tests: the cheap `fast` synthetic world (32 beams, 450 columns)."""
+
+from __future__ import annotations
+
+import pytest
+
+from tp_plugin.data.synthetic import SyntheticDataset
+from tp_plugin.registries import DATASETS
+
+REAL_DRIVE = "/work/shared/data/real_lidar/os1_drive"
+
+
+def fast_config(**overrides) -> dict:
+    cfg = DATASETS.preset_config("synthetic", "fast")
+    cfg.update(overrides)
+    return cfg
+
+
+@pytest.fixture(scope="session")
+def fast_ds() -> SyntheticDataset:
+    """The fast preset with 3 past scans (frames cost ~4 cheap scans)."""
+    import tp_plugin.data  # noqa: F401  (registers "synthetic")
+
+    return DATASETS.build(fast_config(num_past=3, num_frames=50))

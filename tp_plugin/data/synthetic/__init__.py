@@ -1,0 +1,20 @@
+"""The embedded synthetic LiDAR world: the default data source for demos, tests, training and benchmarks."""
+
+from .config import PRESETS, SPLIT_OFFSETS, LidarConfig, SyntheticConfig
+from .dataset import RenderedFrame, SyntheticDataset, build_synthetic
+from .lidar import LidarReturn, SpinningLidar
+from .scene import Scene, generate_scene
+
+__all__ = [
+    "PRESETS",
+    "SPLIT_OFFSETS",
+    "LidarConfig",
+    "LidarReturn",
+    "RenderedFrame",
+    "Scene",
+    "SpinningLidar",
+    "SyntheticConfig",
+    "SyntheticDataset",
+    "build_synthetic",
+    "generate_scene",
+]

@@ -1,0 +1,175 @@
+"""The synthetic world as a map-style dataset of annotated keyframes (ZOD-like) and of sequences.
+
+`ds[i]` is a Frame: the keyframe scan, its `num_past` past scans (newest first) at `scan_period`
+spacing and the keyframe's boxes in the keyframe's ego frame. A box is `ignore` when its object has
+no point in any of those scans. `ds.sequence(i, n)` gives the n consecutive scans of scene i that end
+at its keyframe, oldest first, with boxes for every scan. Timestamps are seconds relative to the
+keyframe (0.0; past scans negative), and the world frame is the keyframe's ego frame. Everything is a
+pure function of (seed, split, index): no state, no global random generator, so DataLoader workers
+agree with the main process, and the keyframe does not depend on num_past.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from registry import to_dict
+from tp_plugin.registries import DATASETS
+
+from ..types import Boxes, Frame, Scan, Sequence
+from .config import PRESETS, SPLIT_OFFSETS, LidarConfig, Split, SyntheticConfig
+from .lidar import SpinningLidar
+from .scene import Scene, generate_scene
+
+
+@dataclass
+class RenderedFrame:
+    """A Frame plus, per box, its object's point count in each scan (column 0 the keyframe, then past)."""
+
+    frame: Frame
+    point_counts: np.ndarray  # (M, 1 + num_past) int64
+
+
+class SyntheticDataset:
+    """Annotated keyframes of the synthetic LiDAR world; see the module docstring."""
+
+    def __init__(
+        self,
+        num_frames: int = 1000,
+        *,
+        split: Split = "train",
+        seed: int = 0,
+        num_past: int = 10,
+        scan_period: float = 0.1,
+        x_range: tuple[float, float] = (0.0, 120.0),
+        y_range: tuple[float, float] = (-40.0, 40.0),
+        density: float = 1.0,
+        clutter: float = 1.0,
+        lidar: LidarConfig | None = None,
+    ) -> None:
+        cfg = SyntheticConfig(num_frames=num_frames, split=split, seed=seed, num_past=num_past,
+                              scan_period=scan_period, x_range=x_range, y_range=y_range, density=density,
+                              clutter=clutter, lidar=lidar if lidar is not None else LidarConfig())
+        self.settings = cfg
+        self.config = {"type": "synthetic", **to_dict(cfg)}
+        self.lidar = SpinningLidar(cfg.lidar)
+
+    @classmethod
+    def from_config(cls, cfg: SyntheticConfig) -> SyntheticDataset:
+        return cls(cfg.num_frames, split=cfg.split, seed=cfg.seed, num_past=cfg.num_past,
+                   scan_period=cfg.scan_period, x_range=cfg.x_range, y_range=cfg.y_range,
+                   density=cfg.density, clutter=cfg.clutter, lidar=cfg.lidar)
+
+    # -- indexing -------------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return self.settings.num_frames
+
+    def _index(self, index: int) -> int:
+        n = len(self)
+        if not isinstance(index, (int, np.integer)) or isinstance(index, bool):
+            raise TypeError(f"dataset index must be an integer, got {type(index).__name__}")
+        i = int(index) + n if index < 0 else int(index)
+        if not 0 <= i < n:
+            raise IndexError(f"index {index} is out of range: the dataset has {n} frames")
+        return i
+
+    def scene_id(self, index: int) -> int:
+        """The world-wide scene id of a dataset index: the split's offset plus the index."""
+        return SPLIT_OFFSETS[self.settings.split] + self._index(index)
+
+    def frame_id(self, index: int) -> str:
+        s = self.settings
+        return f"synthetic-{s.split}-s{s.seed}-{self._index(index):06d}"
+
+    def scene(self, index: int, num_scans: int | None = None) -> Scene:
+        """Scene `index`, populated for `num_scans` scans up to its keyframe (default: 1 + num_past)."""
+        s = self.settings
+        n = s.num_past + 1 if num_scans is None else num_scans
+        return generate_scene(s.seed, self.scene_id(index), (n - 1) * s.scan_period, s.density, s.clutter)
+
+    # -- rendering ------------------------------------------------------------------------------
+    def scan(self, scene: Scene, back: int) -> tuple[Scan, np.ndarray]:
+        """The scan `back` scans before the keyframe (0: the keyframe) and each point's agent row
+        (-1: ground or clutter). Its noise depends only on (seed, scene, back)."""
+        t = -back * self.settings.scan_period
+        prims = scene.ego_primitives(t)
+        rng = np.random.default_rng([self.settings.seed, scene.scene_id, 3, back])
+        ret = self.lidar.cast(prims, rng)
+        owner = np.where(ret.primitive >= 0, prims.instance[np.maximum(ret.primitive, 0)], -1)
+        return Scan(ret.points, t, scene.ego_pose(t)), owner
+
+    def _render(self, scene: Scene, num_scans: int) -> tuple[list[Scan], np.ndarray]:
+        """The last num_scans scans up to the keyframe, oldest first, and per-agent point counts."""
+        scans, counts = [], np.zeros((num_scans, len(scene.agents)), np.int64)
+        for k in range(num_scans):
+            scan, owner = self.scan(scene, num_scans - 1 - k)
+            scans.append(scan)
+            counts[k] = np.bincount(owner[owner >= 0], minlength=len(scene.agents))
+        return scans, counts
+
+    def _annotated(self, scene: Scene, t: float) -> tuple[Boxes, np.ndarray]:
+        """Boxes whose centre lies in the annotated region at time t, and their agent rows."""
+        boxes = scene.ego_boxes(t)
+        s = self.settings
+        cx, cy = boxes.center[:, 0], boxes.center[:, 1]
+        rows = np.flatnonzero((cx >= s.x_range[0]) & (cx < s.x_range[1]) &
+                              (cy >= s.y_range[0]) & (cy < s.y_range[1]))
+        return boxes.select(rows), rows
+
+    def render(self, index: int) -> RenderedFrame:
+        """Frame `index` with the per-scan point count of every annotated object."""
+        s = self.settings
+        scene = self.scene(index)
+        scans, counts = self._render(scene, s.num_past + 1)  # oldest first
+        boxes, rows = self._annotated(scene, 0.0)
+        per_box = counts[::-1][:, rows].T  # keyframe first, then newest past first
+        boxes.ignore = per_box.sum(axis=1) == 0
+        frame = Frame(key=scans[-1], past=scans[-2::-1], boxes=boxes, frame_id=self.frame_id(index))
+        return RenderedFrame(frame, per_box)
+
+    def __getitem__(self, index: int) -> Frame:
+        return self.render(index).frame
+
+    def sequence(self, index: int, num_scans: int) -> Sequence:
+        """`num_scans` consecutive scans of scene `index` ending at its keyframe, oldest first, with
+        boxes for every scan (in that scan's ego frame).
+
+        A box is ignored when its object has no point in that scan nor in the up to `num_past` scans
+        before it in the sequence. The last scan and boxes equal `self[index]`'s keyframe.
+        """
+        scans, boxes = [], []
+        for scan, b in self.iter_sequence(index, num_scans):
+            scans.append(scan)
+            boxes.append(b)
+        return Sequence(scans, boxes, sequence_id=self.frame_id(index))
+
+    def iter_sequence(self, index: int, num_scans: int) -> Iterator[tuple[Scan, Boxes]]:
+        """The scans and boxes of `sequence(index, num_scans)`, rendered one at a time (streaming)."""
+        if isinstance(num_scans, bool) or not isinstance(num_scans, (int, np.integer)) or num_scans < 1:
+            raise ValueError(f"num_scans must be a positive integer, got {num_scans!r}")
+        s = self.settings
+        n = int(num_scans)
+        scene = self.scene(index, n)
+        window: deque[np.ndarray] = deque(maxlen=s.num_past + 1)  # per-agent point counts
+        for k in range(n):
+            scan, owner = self.scan(scene, n - 1 - k)
+            window.append(np.bincount(owner[owner >= 0], minlength=len(scene.agents)))
+            boxes, rows = self._annotated(scene, scan.timestamp)
+            boxes.ignore = np.sum(window, axis=0)[rows] == 0
+            yield scan, boxes
+
+    def __repr__(self) -> str:
+        s = self.settings
+        return (f"SyntheticDataset({len(self)} frames, split={s.split!r}, seed={s.seed}, "
+                f"num_past={s.num_past}, lidar={s.lidar.beams} beams x {s.lidar.columns} columns)")
+
+
+@DATASETS.register("synthetic", config=SyntheticConfig, presets=PRESETS,
+                   summary="embedded synthetic LiDAR world: moving road users, clutter, ray-cast spinning LiDAR")
+def build_synthetic(cfg: SyntheticConfig) -> SyntheticDataset:
+    """Build the synthetic dataset from a validated config."""
+    return SyntheticDataset.from_config(cfg)

@@ -1,0 +1,179 @@
+"""Solid primitives the LiDAR sees, and their ray intersections, vectorized over (ray, primitive) pairs.
+
+Three kinds, all with a yaw about +z: oriented boxes, vertical cylinders and ellipsoids. A table
+holds any mix of them in one frame; `half` means box half sizes, (r, r, half height) for a
+cylinder, or the three radii of an ellipsoid.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+BOX, CYLINDER, ELLIPSOID = 0, 1, 2
+
+
+@dataclass
+class Primitives:
+    """P primitives: kind, centre (P, 3), half extents (P, 3), yaw, reflectivity, owning instance id."""
+
+    kind: np.ndarray  # (P,) int8
+    center: np.ndarray  # (P, 3) float64
+    half: np.ndarray  # (P, 3) float64
+    yaw: np.ndarray  # (P,) float64
+    reflectivity: np.ndarray  # (P,) float64 in (0, 1]
+    instance: np.ndarray  # (P,) int64: track id of the road user, or -1 for static clutter
+
+    def __len__(self) -> int:
+        return len(self.kind)
+
+    @classmethod
+    def empty(cls) -> Primitives:
+        return cls(np.zeros(0, np.int8), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0),
+                   np.zeros(0, np.int64))
+
+    @classmethod
+    def concat(cls, parts: list[Primitives]) -> Primitives:
+        parts = [p for p in parts if len(p)]
+        if not parts:
+            return cls.empty()
+        return cls(*(np.concatenate([getattr(p, f) for p in parts]) for f in
+                     ("kind", "center", "half", "yaw", "reflectivity", "instance")))
+
+    def take(self, index: np.ndarray) -> Primitives:
+        return Primitives(self.kind[index], self.center[index], self.half[index], self.yaw[index],
+                          self.reflectivity[index], self.instance[index])
+
+    def transformed(self, rotation_yaw: float, translation: np.ndarray) -> Primitives:
+        """The same solids after a rotation about z by `rotation_yaw` then a translation (x, y, z)."""
+        c, s = np.cos(rotation_yaw), np.sin(rotation_yaw)
+        center = self.center @ np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]]) + translation
+        return Primitives(self.kind, center, self.half, self.yaw + rotation_yaw, self.reflectivity,
+                          self.instance)
+
+
+def make(kind: int, center, half, yaw=0.0, reflectivity=0.5, instance=-1) -> Primitives:
+    """Primitives from broadcastable per-primitive values."""
+    center = np.atleast_2d(np.asarray(center, dtype=np.float64))
+    n = len(center)
+    return Primitives(
+        np.full(n, kind, np.int8), center, np.broadcast_to(np.asarray(half, np.float64), (n, 3)).copy(),
+        np.broadcast_to(np.asarray(yaw, np.float64), (n,)).copy(),
+        np.broadcast_to(np.asarray(reflectivity, np.float64), (n,)).copy(),
+        np.broadcast_to(np.asarray(instance, np.int64), (n,)).copy(),
+    )
+
+
+def intersect(prims: Primitives, pid: np.ndarray, origin: np.ndarray, direction: np.ndarray,
+              t_min: float) -> np.ndarray:
+    """Distance to the first surface hit beyond t_min for each (primitive pid[k], ray direction[k]).
+
+    `origin` (3,) is shared by all rays; `direction` (K, 3) unit vectors. Misses give +inf. A ray that
+    starts inside a solid does not see it. (The LiDAR uses the same kernels through `intersect_local`.)
+    """
+    rel = origin[None, :] - prims.center
+    cos, sin = np.cos(prims.yaw), np.sin(prims.yaw)
+    out = np.full(len(pid), np.inf)
+    for kind in (BOX, CYLINDER, ELLIPSOID):
+        sel = np.flatnonzero(prims.kind[pid] == kind)
+        if not len(sel):
+            continue
+        p = pid[sel]
+        c, s = cos[p], sin[p]
+        dx, dy, dz = direction[sel, 0], direction[sel, 1], direction[sel, 2]
+        ox = c * rel[p, 0] + s * rel[p, 1]
+        oy = c * rel[p, 1] - s * rel[p, 0]
+        out[sel] = intersect_local(kind, ox, oy, rel[p, 2], c * dx + s * dy, c * dy - s * dx, dz,
+                                   prims.half[p, 0], prims.half[p, 1], prims.half[p, 2], t_min)
+    return out
+
+
+def intersect_local(kind: int, ox, oy, oz, dx, dy, dz, hx, hy, hz, t_min: float) -> np.ndarray:
+    """Ray-solid distances with rays (o + t d) already in each solid's frame; 1-D arrays per pair."""
+    fn = {BOX: _box, CYLINDER: _cylinder, ELLIPSOID: _ellipsoid}[kind]
+    return fn(ox, oy, oz, dx, dy, dz, hx, hy, hz, t_min)
+
+
+def _first(t_near: np.ndarray, t_far: np.ndarray, t_min: float) -> np.ndarray:
+    """Entry distance where the segment [t_near, t_far] is non-empty and starts beyond t_min."""
+    return np.where((t_near <= t_far) & (t_near > t_min), t_near, np.inf)
+
+
+def _box(ox, oy, oz, dx, dy, dz, hx, hy, hz, t_min):
+    t_near = np.full(len(ox), -np.inf)
+    t_far = np.full(len(ox), np.inf)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for o, d, h in ((ox, dx, hx), (oy, dy, hy), (oz, dz, hz)):
+            inv = 1.0 / d  # +-inf for rays parallel to the slab; fmin/fmax skip the 0 * inf NaNs
+            t1 = (-h - o) * inv
+            t2 = (h - o) * inv
+            np.fmax(t_near, np.fmin(t1, t2), out=t_near)
+            np.fmin(t_far, np.fmax(t1, t2), out=t_far)
+    return _first(t_near, t_far, t_min)
+
+
+def _cylinder(ox, oy, oz, dx, dy, dz, hx, hy, hz, t_min):
+    r = hx
+    a = dx * dx + dy * dy
+    b = ox * dx + oy * dy
+    c = ox * ox + oy * oy - r * r
+    disc = b * b - a * c
+    with np.errstate(divide="ignore", invalid="ignore"):
+        root = np.sqrt(np.maximum(disc, 0.0))
+        # Slab of the infinite cylinder along the ray, then of the z extent: their overlap is the solid.
+        t1 = np.where((disc >= 0) & (a > 1e-18), (-b - root) / a, np.where(c <= 0, -np.inf, np.inf))
+        t2 = np.where((disc >= 0) & (a > 1e-18), (-b + root) / a, np.where(c <= 0, np.inf, -np.inf))
+        dzs = np.where(np.abs(dz) < 1e-12, 1e-12, dz)
+        z1 = (-hz - oz) / dzs
+        z2 = (hz - oz) / dzs
+    t_near = np.maximum(t1, np.minimum(z1, z2))
+    t_far = np.minimum(t2, np.maximum(z1, z2))
+    return _first(t_near, t_far, t_min)
+
+
+def _ellipsoid(ox, oy, oz, dx, dy, dz, hx, hy, hz, t_min):
+    ox, oy, oz = ox / hx, oy / hy, oz / hz
+    dx, dy, dz = dx / hx, dy / hy, dz / hz
+    a = dx * dx + dy * dy + dz * dz
+    b = ox * dx + oy * dy + oz * dz
+    c = ox * ox + oy * oy + oz * oz - 1.0
+    disc = b * b - a * c
+    root = np.sqrt(np.maximum(disc, 0.0))
+    t_near = np.where(disc >= 0, (-b - root) / a, np.inf)
+    t_far = np.where(disc >= 0, (-b + root) / a, -np.inf)
+    return _first(t_near, t_far, t_min)
+
+
+def surface_normals(prims: Primitives, pid: np.ndarray, px, py, pz) -> tuple[np.ndarray, ...]:
+    """Outward unit normals (nx, ny, nz) at hit points (px, py, pz) on primitives pid."""
+    yaw = prims.yaw[pid]
+    c, s = np.cos(yaw), np.sin(yaw)
+    rx = px - prims.center[:, 0][pid]
+    ry = py - prims.center[:, 1][pid]
+    lz = pz - prims.center[:, 2][pid]
+    lx = c * rx + s * ry
+    ly = c * ry - s * rx
+    hx, hy, hz = prims.half[:, 0][pid], prims.half[:, 1][pid], prims.half[:, 2][pid]
+    kind = prims.kind[pid]
+    # Boxes: the face whose normalized coordinate is largest.
+    qx, qy, qz = lx / hx, ly / hy, lz / hz
+    ax, ay, az = np.abs(qx), np.abs(qy), np.abs(qz)
+    on_x = (ax >= ay) & (ax >= az)
+    on_y = ~on_x & (ay >= az)
+    on_z = ~on_x & ~on_y
+    nx, ny, nz = np.sign(qx) * on_x, np.sign(qy) * on_y, np.sign(qz) * on_z
+    cyl = kind == CYLINDER
+    if cyl.any():  # the cap where the hit is on it, otherwise radial
+        cap = az >= 1 - 1e-6
+        nx = np.where(cyl, np.where(cap, 0.0, lx), nx)
+        ny = np.where(cyl, np.where(cap, 0.0, ly), ny)
+        nz = np.where(cyl, np.where(cap, np.sign(lz), 0.0), nz)
+    ell = kind == ELLIPSOID
+    if ell.any():  # gradient of the implicit surface
+        nx = np.where(ell, qx / hx, nx)
+        ny = np.where(ell, qy / hy, ny)
+        nz = np.where(ell, qz / hz, nz)
+    norm = np.maximum(np.sqrt(nx * nx + ny * ny + nz * nz), 1e-12)
+    nx, ny, nz = nx / norm, ny / norm, nz / norm
+    return c * nx - s * ny, s * nx + c * ny, nz

@@ -1,0 +1,184 @@
+"""Bird's-eye-view pictures: points of a keyframe and its past scans, boxes with heading arrows, range rings.
+
+matplotlib (the `viz` extra) is imported only inside the functions that draw. Points are rasterized
+with numpy (a cell per pixel, coloured by the highest point's height or by the newest scan's age)
+and the PNG is written atomically (temp file in the same folder, then os.replace).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from .data.transforms import relative_transform, transform_points
+from .data.types import CLASS_NAMES, Boxes, Frame, Scan
+
+CLASS_COLORS: dict[str, str] = {"Vehicle": "#1f57d6", "VulnerableVehicle": "#d62728", "Pedestrian": "#1e9e3a"}
+"""As in the paper's figure: vehicles blue, vulnerable vehicles (cyclists) red, pedestrians green."""
+
+ColorBy = Literal["height", "age"]
+
+
+def box_corners(boxes: Boxes) -> np.ndarray:
+    """(M, 5, 2) closed BEV outlines: front-left, front-right, rear-right, rear-left, front-left."""
+    hl, hw = boxes.size[:, 0] / 2, boxes.size[:, 1] / 2
+    local = np.stack([np.stack([hl, hw], 1), np.stack([hl, -hw], 1), np.stack([-hl, -hw], 1),
+                      np.stack([-hl, hw], 1), np.stack([hl, hw], 1)], axis=1)
+    c, s = np.cos(boxes.yaw)[:, None], np.sin(boxes.yaw)[:, None]
+    x = boxes.center[:, None, 0] + c * local[..., 0] - s * local[..., 1]
+    y = boxes.center[:, None, 1] + s * local[..., 0] + c * local[..., 1]
+    return np.stack([x, y], axis=-1)
+
+
+def bev_raster(key: Scan, past: Sequence[Scan], x_range: tuple[float, float], y_range: tuple[float, float],
+               resolution: float, color_by: ColorBy) -> np.ndarray:
+    """(ny, nx) image, row 0 at y_min: the highest z per cell, or the newest scan age (0 = keyframe)
+    per cell; NaN where no point falls. Past scans are moved into the keyframe's ego frame."""
+    nx = max(1, int(np.ceil((x_range[1] - x_range[0]) / resolution)))
+    ny = max(1, int(np.ceil((y_range[1] - y_range[0]) / resolution)))
+    fill = -np.inf if color_by == "height" else np.inf
+    image = np.full(ny * nx, fill)
+    for age, scan in enumerate([key, *past]):
+        pts = scan.points if age == 0 else transform_points(scan.points, relative_transform(key.pose, scan.pose))
+        i = np.floor((pts[:, 0] - x_range[0]) / resolution).astype(np.int64)
+        j = np.floor((pts[:, 1] - y_range[0]) / resolution).astype(np.int64)
+        ok = (i >= 0) & (i < nx) & (j >= 0) & (j < ny)
+        flat = j[ok] * nx + i[ok]
+        if color_by == "height":
+            np.maximum.at(image, flat, pts[ok, 2].astype(np.float64))
+        else:
+            np.minimum.at(image, flat, float(age))
+    image[~np.isfinite(image)] = np.nan
+    return image.reshape(ny, nx)
+
+
+def render_bev(
+    out: str | os.PathLike[str],
+    key: Scan,
+    past: Sequence[Scan] = (),
+    gt: Boxes | None = None,
+    pred: Boxes | None = None,
+    *,
+    color_by: ColorBy = "height",
+    x_range: tuple[float, float] = (-10.0, 120.0),
+    y_range: tuple[float, float] = (-40.0, 40.0),
+    resolution: float = 0.2,
+    ring_step: float = 25.0,
+    min_score: float = 0.0,
+    title: str | None = None,
+) -> Path:
+    """Draw a BEV PNG of `key` (and `past`, newest first) with ground-truth and predicted boxes."""
+    from matplotlib.collections import LineCollection
+    from matplotlib.colors import LinearSegmentedColormap
+    from matplotlib.figure import Figure
+    from matplotlib.lines import Line2D
+
+    if color_by not in ("height", "age"):
+        raise ValueError(f"color_by must be 'height' or 'age', got {color_by!r}")
+    if not (x_range[0] < x_range[1] and y_range[0] < y_range[1] and resolution > 0):
+        raise ValueError(f"bad view: x_range {x_range}, y_range {y_range}, resolution {resolution}")
+    image = bev_raster(key, past, x_range, y_range, resolution, color_by)
+    width = 12.0
+    height = width * (y_range[1] - y_range[0]) / (x_range[1] - x_range[0]) + 0.9
+    fig = Figure(figsize=(width + 1.6, height), dpi=110)
+    ax = fig.add_axes((0.06, 0.07, 0.80, 0.86))
+    if color_by == "height":
+        cmap = LinearSegmentedColormap.from_list("bev_height", ["#cfcfcf", "#8a8a8a", "#3a3a3a", "#000000"])
+        vmin, vmax, label = -0.2, 3.0, "height above ground (m)"
+    else:
+        cmap, vmin, vmax, label = "Greys_r", 0.0, max(len(past), 1) * 1.4, "scan age (scans before key)"
+    shown = ax.imshow(image, origin="lower", extent=(*x_range, *y_range), cmap=cmap, vmin=vmin, vmax=vmax,
+                      interpolation="nearest", aspect="equal")
+    ax.set_facecolor("white")
+    cax = fig.add_axes((0.875, 0.2, 0.015, 0.6))
+    fig.colorbar(shown, cax=cax, label=label)
+    _range_rings(ax, x_range, y_range, ring_step)
+    handles = []
+    for boxes, style, name in ((gt, "-", "ground truth"), (pred, "--", "prediction")):
+        if boxes is None or not len(boxes):
+            continue
+        keep = np.ones(len(boxes), bool) if boxes.score is None else boxes.score >= min_score
+        boxes = boxes.select(keep)
+        corners = box_corners(boxes)
+        for k, cls in enumerate(CLASS_NAMES):
+            sel = boxes.label == k
+            if not sel.any():
+                continue
+            ignored = boxes.ignore[sel] if boxes.score is None else np.zeros(int(sel.sum()), bool)
+            for mask, ls, alpha in ((~ignored, style, 1.0), (ignored, ":", 0.55)):
+                if mask.any():
+                    ax.add_collection(LineCollection(corners[sel][mask], colors=CLASS_COLORS[cls],
+                                                     linestyles=ls, linewidths=1.1, alpha=alpha))
+            b = boxes.select(sel)
+            reach = b.size[:, 0] / 2 + 1.0
+            ax.quiver(b.center[:, 0], b.center[:, 1], np.cos(b.yaw) * reach, np.sin(b.yaw) * reach,
+                      color=CLASS_COLORS[cls], angles="xy", scale_units="xy", scale=1.0, width=0.0016,
+                      headwidth=4, headlength=4, alpha=0.9)
+        handles.append(Line2D([], [], color="black", ls=style, lw=1.1, label=name))
+    handles += [Line2D([], [], color=c, lw=3, label=n) for n, c in CLASS_COLORS.items()]
+    if gt is not None and gt.ignore.any():
+        handles.append(Line2D([], [], color="grey", ls=":", lw=1.1, label="ignored (no points)"))
+    ax.legend(handles=handles, loc="upper left", fontsize=8, framealpha=0.85)
+    ax.set_xlim(*x_range)
+    ax.set_ylim(*y_range)
+    ax.set_xlabel("x forward (m)")
+    ax.set_ylabel("y left (m)")
+    n_points = len(key.points) + sum(len(s.points) for s in past)
+    ax.set_title(title or f"keyframe + {len(past)} past scans, {n_points} points", fontsize=10)
+    return _save_png(fig, Path(out))
+
+
+def render_frame(out: str | os.PathLike[str], frame: Frame, pred: Boxes | None = None,
+                 num_past: int | None = None, **kwargs) -> Path:
+    """render_bev of a Frame: its keyframe, past scans (all, or the newest num_past) and boxes."""
+    past = frame.past if num_past is None else frame.past[:num_past]
+    title = kwargs.pop("title", None) or (
+        f"{frame.frame_id}: keyframe + {len(past)} past scans, {len(frame.key.points)} key points, "
+        f"{len(frame.boxes)} boxes ({int(frame.boxes.ignore.sum())} ignored)")
+    return render_bev(out, frame.key, past, frame.boxes, pred, title=title, **kwargs)
+
+
+def _range_rings(ax, x_range, y_range, step: float) -> None:
+    if step <= 0:
+        return
+    far = float(np.hypot(max(abs(x_range[0]), abs(x_range[1])), max(abs(y_range[0]), abs(y_range[1]))))
+    theta = np.linspace(0, 2 * np.pi, 361)
+    for r in np.arange(step, far + 1e-9, step):
+        ax.plot(r * np.cos(theta), r * np.sin(theta), color="#888888", lw=0.6, ls="-", alpha=0.5, zorder=0.5)
+        # Label where the ring leaves the view on the +y side, or on the x axis.
+        a = np.deg2rad(20.0)
+        x, y = r * np.cos(a), r * np.sin(a)
+        if x_range[0] < x < x_range[1] and y_range[0] < y < y_range[1]:
+            ax.text(x, y, f"{r:g} m", fontsize=7, color="#555555", ha="center", va="center")
+
+
+def _save_png(fig, out: Path) -> Path:
+    """Render, quantize to a 256-colour palette (small files), write atomically."""
+    import io
+
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from PIL import Image
+
+    if out.parent and not out.parent.is_dir():
+        raise FileNotFoundError(f"output folder {out.parent} does not exist")
+    FigureCanvasAgg(fig)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", facecolor="white")
+    img = Image.open(io.BytesIO(buf.getvalue())).convert("RGB").quantize(colors=256, method=Image.Quantize.FASTOCTREE)
+    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            img.save(handle, format="PNG", optimize=True)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        os.replace(tmp, out)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return out

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 from tp_plugin.data.synthetic import SyntheticDataset
 from tp_plugin.registries import DATASETS
 
-REAL_DRIVE = "/work/shared/data/real_lidar/os1_drive"
+# 3 real Ouster OS-1-128 scans with poses, shipped with the tests (BSD-3, notices beside them).
+REAL_DRIVE = str(Path(__file__).resolve().parents[1] / "assets" / "real_lidar" / "os1_drive")
 
 
 def fast_config(**overrides) -> dict:

@@ -8,13 +8,11 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from tp_plugin.cli.main import main
 
 from .conftest import REAL_DRIVE
 
-pytest.importorskip("matplotlib")
 TP = Path(sys.executable).with_name("tp")
 
 
@@ -39,7 +37,6 @@ def test_synthetic_frame_with_gt_and_predictions(tmp_path, capsys, fast_ds):
     assert "wrote" in said and frame.frame_id in said and "5 predictions" in said
 
 
-@pytest.mark.skipif(not Path(REAL_DRIVE).is_dir(), reason="the shared real drive is not on this machine")
 def test_recorded_drive(tmp_path, capsys):
     out = tmp_path / "drive.png"
     rc = main(["viz", "--scans", REAL_DRIVE, "--sensor-height", "1.97", "--index", "2", "--color", "age",

@@ -14,10 +14,7 @@ from tp_plugin.data.transforms import pose_from_xy_yaw
 
 from .conftest import REAL_DRIVE
 
-needs_real = pytest.mark.skipif(not Path(REAL_DRIVE).is_dir(), reason="the shared real drive is not on this machine")
 
-
-@needs_real
 def test_real_ouster_drive_in_the_sensor_frame():
     drive = RecordedDrive(REAL_DRIVE)
     assert len(drive) == 3 and drive.issues == []
@@ -29,7 +26,6 @@ def test_real_ouster_drive_in_the_sensor_frame():
     assert ground == pytest.approx(-1.97, abs=0.05)  # a roof LiDAR: the road is ~2 m below
 
 
-@needs_real
 def test_real_drive_moved_into_the_ego_frame_aligns_static_structure():
     drive = RecordedDrive(REAL_DRIVE, sensor_height=1.97)
     scans = [s.scan for s in drive.scans()]

@@ -206,7 +206,7 @@ def test_static_points_align_under_the_relative_transform():
 
 
 def test_pickle_and_dataloader_workers_agree(fast_ds):
-    torch = pytest.importorskip("torch")
+    import torch
     clone = pickle.loads(pickle.dumps(fast_ds))
     assert frames_equal(clone[2], fast_ds[2])
     loader = torch.utils.data.DataLoader(fast_ds, batch_size=2, num_workers=2, collate_fn=list,

@@ -4,12 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from PIL import Image
 
 from tp_plugin.data import Boxes, Scan, pose_from_xy_yaw
 from tp_plugin.viz import CLASS_COLORS, bev_raster, box_corners, render_bev, render_frame
-
-Image = pytest.importorskip("PIL.Image")
-pytest.importorskip("matplotlib")
 
 
 def colour_pixels(img: np.ndarray, hex_colour: str, tol: int = 40) -> int:
@@ -58,7 +56,7 @@ def test_raster_puts_points_where_they_belong_and_moves_past_scans():
 
 
 def test_box_outlines_match_shapely():
-    shapely = pytest.importorskip("shapely.geometry")
+    import shapely.geometry as shapely
     boxes = Boxes([[5.0, 2.0, 0.8], [40.0, -3.0, 0.9]], [[4.5, 1.9, 1.6], [0.7, 0.7, 1.75]], [0.4, -2.0], [0, 2])
     for k, ring in enumerate(box_corners(boxes)):
         poly = shapely.Polygon(ring)

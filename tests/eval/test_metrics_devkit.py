@@ -12,14 +12,13 @@ import math
 
 import numpy as np
 import pytest
+import zod.eval.detection as detection  # the ZOD devkit (dev extra)
+from pyquaternion import Quaternion
+from zod.eval.detection._nuscenes_eval.common.utils import center_distance
+from zod.eval.detection._nuscenes_eval.detection.algo import accumulate, calc_ap
 
 from tp_plugin.data.types import CLASS_NAMES, Boxes
 from tp_plugin.eval.metrics import EvalSettings, bin_label, evaluate
-
-detection = pytest.importorskip("zod.eval.detection", reason="the ZOD devkit (dev extra) is not installed")
-from pyquaternion import Quaternion  # noqa: E402  (installed with zod)
-from zod.eval.detection._nuscenes_eval.common.utils import center_distance  # noqa: E402
-from zod.eval.detection._nuscenes_eval.detection.algo import accumulate, calc_ap  # noqa: E402
 
 TOL = 1e-6
 

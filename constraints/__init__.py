@@ -1,0 +1,34 @@
+"""DLA/TensorRT support tables and the ONNX graph linter behind `tp-lint` (torch-free).
+
+    from constraints import lint
+    report = lint("dense.onnx", target="orin-dla-trt10")
+    print(report.to_text()); report.raise_for_verdict()
+
+Heavy imports (onnx) happen inside the functions that use them.
+"""
+
+from __future__ import annotations
+
+from constraints.catalog import RULES, Rule
+from constraints.errors import ConstraintsError, LintError, ModelInputError, TargetError
+from constraints.lint import lint
+from constraints.report import Finding, Report
+from constraints.targets import DEFAULT_TARGET, Target, list_targets, load_target
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "DEFAULT_TARGET",
+    "RULES",
+    "ConstraintsError",
+    "Finding",
+    "LintError",
+    "ModelInputError",
+    "Report",
+    "Rule",
+    "Target",
+    "TargetError",
+    "lint",
+    "list_targets",
+    "load_target",
+]

@@ -1,0 +1,134 @@
+"""`tp-lint MODEL.onnx [--target T] [--format text|json|sarif] ...`: the ship gate's CLI.
+
+Exit codes: 0 the model passes; 1 error findings (or warnings under --strict); 2 unusable input
+or a usage error, always as one line on stderr and never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+from collections.abc import Sequence
+
+PROG = "tp-lint"
+EXIT_PASS, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
+
+
+class _UsageError(Exception):
+    pass
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line instead of usage + error, still exit 2
+        raise _UsageError(message)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from constraints.targets import DEFAULT_TARGET
+
+    parser = _Parser(prog=PROG, description="Lint an ONNX model against a DLA/TensorRT support table.")
+    parser.add_argument("model", nargs="?", help="the .onnx file to lint")
+    parser.add_argument("--target", "-t", default=DEFAULT_TARGET,
+                        help=f"target name or table .json path (default {DEFAULT_TARGET}); see --list-targets")
+    parser.add_argument("--format", "-f", choices=("text", "json", "sarif"), default="text", help="report format")
+    parser.add_argument("--allow-gpu-fallback", action="store_true",
+                        help="ops that cannot run on DLA go to the GPU: warnings plus a partition report")
+    parser.add_argument("--select", help="only these rules (ids or prefixes, comma-separated: LIM,OPS001)")
+    parser.add_argument("--ignore", help="drop these rules (ids or prefixes, comma-separated)")
+    parser.add_argument("--strict", action="store_true", help="warnings fail the model too (exit 1)")
+    parser.add_argument("--output", "-o", help="write the report to this file (atomically) instead of stdout")
+    parser.add_argument("--list-targets", action="store_true", help="print the bundled targets and exit")
+    parser.add_argument("--list-rules", action="store_true", help="print the rule catalog and exit")
+    parser.add_argument("--version", action="store_true", help="print the version and exit")
+    return parser
+
+
+def _write_atomic(path: str, text: str) -> None:
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix=".tp-lint-", suffix=".tmp", dir=folder)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _render(report: object, fmt: str) -> str:
+    if fmt == "json":
+        return report.to_json() + "\n"  # type: ignore[attr-defined]
+    if fmt == "sarif":
+        return report.to_sarif() + "\n"  # type: ignore[attr-defined]
+    return report.to_text()  # type: ignore[attr-defined]
+
+
+def _run(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    if args.version:
+        from constraints import __version__
+
+        print(f"{PROG} {__version__}")
+        return EXIT_PASS
+    if args.list_targets:
+        from constraints.targets import list_targets, load_target
+
+        for name in list_targets():
+            table = load_target(name)
+            print(f"{name:<18} {table.device:<4} opset {table.opset_min}-{table.opset_max}  {table.title}")
+        return EXIT_PASS
+    if args.list_rules:
+        from constraints.catalog import RULES
+
+        for rule in RULES.values():
+            print(f"{rule.id}  {rule.name:<22} {rule.summary}")
+        return EXIT_PASS
+    if not args.model:
+        raise _UsageError("the following argument is required: model")
+    from constraints.lint import lint
+
+    report = lint(args.model, target=args.target, allow_gpu_fallback=args.allow_gpu_fallback,
+                  select=args.select, ignore=args.ignore, strict=args.strict)
+    text = _render(report, args.format)
+    if args.output:
+        try:
+            _write_atomic(args.output, text)
+        except OSError as exc:
+            raise _UsageError(f"cannot write {args.output}: {exc.strerror or exc}") from None
+        if args.format != "text":
+            print(report.to_text().splitlines()[-1], file=sys.stderr)
+    else:
+        sys.stdout.write(text)
+        sys.stdout.flush()
+    return report.exit_code()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of `tp-lint` (console script `constraints.cli:main`)."""
+    from constraints.errors import ConstraintsError
+
+    arguments = list(sys.argv[1:] if argv is None else argv)
+    try:
+        return _run(arguments)
+    except _UsageError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except ConstraintsError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return EXIT_USAGE
+    except SystemExit as exc:  # argparse --help
+        return int(exc.code or 0) if isinstance(exc.code, int) else EXIT_USAGE
+    except Exception as exc:  # never a traceback at the CLI; TP_LINT_DEBUG=1 re-raises
+        if os.environ.get("TP_LINT_DEBUG"):
+            raise
+        print(f"{PROG}: internal error: {type(exc).__name__}: {exc} (set TP_LINT_DEBUG=1 for a traceback)",
+              file=sys.stderr)
+        return EXIT_USAGE

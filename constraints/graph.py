@@ -1,0 +1,246 @@
+"""Graph facts: an index over one ONNX graph that every rule reads (built once per lint).
+
+Producers and consumers of each tensor, types and shapes (after shape inference), a
+topological order with cycle detection, undefined inputs, and constant analysis: which tensors
+TensorRT can compute at build time (initializers, Constant, ConstantOfShape, Shape of a static
+tensor, and any deterministic node whose inputs are all constant) and which nodes therefore fold.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    import numpy as np
+    from onnx import ModelProto, NodeProto, TensorProto, ValueInfoProto
+
+Dim = int | str | None
+Shape = tuple[Dim, ...]
+
+DEFAULT_DOMAINS = ("", "ai.onnx")
+# ops whose output is not a function of their inputs, so never folded at build time
+NON_FOLDABLE = frozenset({
+    "RandomNormal", "RandomNormalLike", "RandomUniform", "RandomUniformLike", "Multinomial",
+    "Bernoulli", "If", "Loop", "Scan",
+})
+SMALL_CONSTANT = 4096  # elements; larger constants are never decoded to numpy
+
+
+@dataclass
+class TensorInfo:
+    """Element type (onnx.TensorProto enum, 0 = unknown) and shape (None = unknown rank)."""
+
+    elem_type: int = 0
+    shape: Shape | None = None
+
+    @property
+    def rank(self) -> int | None:
+        return None if self.shape is None else len(self.shape)
+
+    @property
+    def static(self) -> bool:
+        return self.shape is not None and all(isinstance(d, int) and d >= 0 for d in self.shape)
+
+
+@dataclass
+class GraphIndex:
+    """Facts about the top-level graph of a model; build with `GraphIndex.build(model, inferred)`."""
+
+    nodes: list[NodeProto]
+    names: list[str]
+    opsets: dict[str, int]
+    inputs: list[str]
+    outputs: list[str]
+    initializers: dict[str, TensorProto]
+    info: dict[str, TensorInfo]
+    producer: dict[str, int]
+    consumers: dict[str, list[int]]
+    order: list[int]
+    cyclic: set[int]
+    undefined: list[tuple[int, str]]
+    constant: set[str] = field(default_factory=set)
+    folded: list[bool] = field(default_factory=list)
+    constant_protos: dict[str, TensorProto] = field(default_factory=dict)
+    _values: dict[str, Any] = field(default_factory=dict, repr=False)
+
+    @classmethod
+    def build(cls, model: ModelProto, inferred: ModelProto | None = None) -> GraphIndex:
+        graph = model.graph
+        nodes = list(graph.node)
+        names = [n.name or f"<{n.op_type}#{i}>" for i, n in enumerate(nodes)]
+        opsets: dict[str, int] = {}
+        for entry in model.opset_import:
+            opsets["" if entry.domain == "ai.onnx" else entry.domain] = int(entry.version)
+        initializers = {t.name: t for t in graph.initializer}
+        info: dict[str, TensorInfo] = {}
+        for name, tensor in initializers.items():
+            info[name] = TensorInfo(int(tensor.data_type), tuple(int(d) for d in tensor.dims))
+        source = inferred.graph if inferred is not None else graph
+        for vi in list(source.value_info) + list(source.input) + list(source.output):
+            parsed = _value_info(vi)
+            if parsed is not None and vi.name not in initializers:
+                info[vi.name] = parsed
+        for vi in list(graph.input) + list(graph.output):  # declared types win over inferred ones
+            parsed = _value_info(vi)
+            if parsed is not None and vi.name not in initializers:
+                old = info.get(vi.name)
+                if old is None or parsed.shape is not None or old.shape is None:
+                    info[vi.name] = parsed
+        producer: dict[str, int] = {}
+        consumers: dict[str, list[int]] = {}
+        constant_protos: dict[str, TensorProto] = {}
+        for i, node in enumerate(nodes):
+            for out in node.output:
+                if out:
+                    producer.setdefault(out, i)
+            for inp in node.input:
+                if inp:
+                    consumers.setdefault(inp, []).append(i)
+            if node.op_type == "Constant" and node.domain in DEFAULT_DOMAINS and node.output:
+                tensor = _constant_tensor(node)
+                if tensor is not None:
+                    constant_protos[node.output[0]] = tensor
+                    info.setdefault(node.output[0], TensorInfo(int(tensor.data_type), tuple(tensor.dims)))
+        graph_inputs = [vi.name for vi in graph.input if vi.name not in initializers]
+        known = set(initializers) | {vi.name for vi in graph.input} | set(producer)
+        undefined = [(i, t) for i, n in enumerate(nodes) for t in n.input if t and t not in known]
+        order, cyclic = _topological_order(nodes, producer)
+        index = cls(
+            nodes=nodes, names=names, opsets=opsets, inputs=graph_inputs,
+            outputs=[vi.name for vi in graph.output], initializers=initializers, info=info,
+            producer=producer, consumers=consumers, order=order, cyclic=cyclic, undefined=undefined,
+            constant_protos=constant_protos,
+        )
+        index._fold_constants()
+        return index
+
+    @property
+    def opset(self) -> int:
+        """The default-domain (ai.onnx) opset version, 0 when the model imports none."""
+        return self.opsets.get("", 0)
+
+    def tensor(self, name: str) -> TensorInfo:
+        return self.info.get(name) or TensorInfo()
+
+    def is_constant(self, name: str) -> bool:
+        return name in self.constant
+
+    def data_inputs(self, i: int) -> list[str]:
+        """Inputs of node `i` that are computed at run time (not build-time constants)."""
+        return [t for t in self.nodes[i].input if t and t not in self.constant]
+
+    def value(self, name: str) -> np.ndarray | None:
+        """Numpy value of a small initializer or Constant output, or None when unknown/large/external."""
+        if name in self._values:
+            return self._values[name]
+        proto = self.initializers.get(name) or self.constant_protos.get(name)
+        result = None
+        if proto is not None and proto.data_location != 1:  # 1 = EXTERNAL, never read
+            count = 1
+            for d in proto.dims:
+                count *= int(d)
+            if count <= SMALL_CONSTANT:
+                try:
+                    from onnx import numpy_helper
+
+                    result = numpy_helper.to_array(proto)
+                except Exception:
+                    result = None
+        self._values[name] = result
+        return result
+
+    def _fold_constants(self) -> None:
+        """Mark build-time constant tensors and the nodes that TensorRT folds away."""
+        constant = set(self.initializers)
+        folded = [False] * len(self.nodes)
+        for i in self.order:
+            node = self.nodes[i]
+            if node.domain not in DEFAULT_DOMAINS or node.op_type in NON_FOLDABLE:
+                continue
+            inputs = [t for t in node.input if t]
+            if node.op_type == "Constant":
+                ok = True
+            elif node.op_type in ("Shape", "Size"):
+                ok = bool(inputs) and (inputs[0] in constant or self.tensor(inputs[0]).static)
+            else:
+                ok = bool(inputs) and all(t in constant for t in inputs)
+            if ok:
+                folded[i] = True
+                constant.update(t for t in node.output if t)
+        self.constant = constant
+        self.folded = folded
+
+
+def _value_info(vi: ValueInfoProto) -> TensorInfo | None:
+    if not vi.HasField("type") or vi.type.WhichOneof("value") != "tensor_type":
+        return None
+    tensor_type = vi.type.tensor_type
+    if not tensor_type.HasField("shape"):
+        return TensorInfo(int(tensor_type.elem_type), None)
+    dims: list[Dim] = []
+    for dim in tensor_type.shape.dim:
+        kind = dim.WhichOneof("value")
+        dims.append(int(dim.dim_value) if kind == "dim_value" else (dim.dim_param or None) if kind else None)
+    return TensorInfo(int(tensor_type.elem_type), tuple(dims))
+
+
+def _constant_tensor(node: NodeProto) -> TensorProto | None:
+    """The tensor a Constant node holds (value / value_float(s) / value_int(s)), or None."""
+    from onnx import helper, numpy_helper
+
+    for attr in node.attribute:
+        try:
+            if attr.name == "value" and attr.type == attr.TENSOR:
+                return attr.t
+            if attr.name in ("value_float", "value_floats", "value_int", "value_ints"):
+                import numpy as np
+
+                value = helper.get_attribute_value(attr)
+                dtype = np.float32 if "float" in attr.name else np.int64
+                return numpy_helper.from_array(np.asarray(value, dtype=dtype))
+        except Exception:
+            return None
+    return None
+
+
+def _topological_order(nodes: list[NodeProto], producer: dict[str, int]) -> tuple[list[int], set[int]]:
+    """Kahn's algorithm over node dependencies; nodes left over sit on (or behind) a cycle."""
+    indegree = [0] * len(nodes)
+    children: list[list[int]] = [[] for _ in nodes]
+    self_loops: set[int] = set()
+    for i, node in enumerate(nodes):
+        parents = {producer[t] for t in node.input if t in producer and producer[t] != i}
+        if any(producer.get(t) == i for t in node.input if t):
+            indegree[i] += 1  # a node that reads its own output is a cycle of one
+            self_loops.add(i)
+        for p in parents:
+            children[p].append(i)
+        indegree[i] += len(parents)
+    queue = deque(i for i, d in enumerate(indegree) if d == 0)
+    order: list[int] = []
+    while queue:
+        i = queue.popleft()
+        order.append(i)
+        for c in children[i]:
+            indegree[c] -= 1
+            if indegree[c] == 0:
+                queue.append(c)
+    left = set(range(len(nodes))) - set(order)
+    # peel nodes that only lie downstream of a cycle: what remains is on a cycle
+    succ = {i: [c for c in children[i] if c in left] + ([i] if i in self_loops else []) for i in left}
+    outdeg = {i: len(s) for i, s in succ.items()}
+    preds: dict[int, list[int]] = {i: [] for i in left}
+    for i, cs in succ.items():
+        for c in cs:
+            preds[c].append(i)
+    stack = [i for i, d in outdeg.items() if d == 0]
+    while stack:
+        i = stack.pop()
+        left.discard(i)
+        for p in preds[i]:
+            outdeg[p] -= 1
+            if outdeg[p] == 0:
+                stack.append(p)
+    return order, left

@@ -1,0 +1,286 @@
+"""Support tables: load, validate and look up one target (a JSON file in constraints/tables/).
+
+A table is data: which ONNX ops the target's TensorRT parser imports, which of them run on the
+target device, and the attribute/shape limits of each, every one with citation tags. Tags are
+those of shared/reference/dla_support.md (D1, H@10.7, SW, ...), defined in the table's `sources`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from functools import lru_cache
+from importlib import resources
+from typing import Any, Literal
+
+from constraints.catalog import RULES
+from constraints.errors import TargetError
+
+Status = Literal["native", "unverified", "gpu", "unsupported", "folded", "passthrough"]
+STATUSES: tuple[str, ...] = ("native", "unverified", "gpu", "unsupported", "folded", "passthrough")
+DEVICES = ("dla", "gpu")
+FAMILIES = ("attention", "recurrent", "scatter", "sparse", "control-flow")
+AXES = ("N", "C", "H", "W")
+
+# check name -> required parameter names (the evaluators live in constraints/checks.py)
+CHECKS: dict[str, tuple[str, ...]] = {
+    "range": ("fact",),
+    "equal": ("fact", "value"),
+    "one_of": ("fact", "values"),
+    "less_than": ("fact", "other"),
+    "deconv_window": ("fact", "max", "long"),
+    "not_square": ("fact", "min", "max"),
+    "constant": ("inputs",),
+    "rank": ("value",),
+    "axis": ("fact", "allowed"),
+    "cbuf": ("banks", "bytes"),
+    "softmax_length": ("approx_max", "exact_max"),
+    "resize_scales": ("nearest_max", "linear_max"),
+    "resize_modes": ("allowed",),
+}
+_LIMIT_KEYS = {"rule", "check", "sources", "hint", "severity", "scope", "note", "min", "max"} | {
+    p for params in CHECKS.values() for p in params
+}
+_OP_KEYS = {"layer", "status", "family", "reason", "hint", "sources", "limits", "note"}
+_TOP_KEYS = {
+    "schema", "target", "table_version", "title", "device", "trt_versions", "notes", "sources",
+    "opset", "limits", "parser", "default", "ops",
+}
+_TARGET_LIMITS = ("static_shapes", "max_batch", "max_dim", "dtypes", "max_loadables")
+
+TABLE_PACKAGE = "constraints.tables"
+DEFAULT_TARGET = "orin-dla-trt10"
+
+
+@dataclass(frozen=True)
+class Limit:
+    """One checkable limit of an op: the `check` evaluator with its parameters."""
+
+    rule: str
+    check: str
+    params: dict[str, Any]
+    sources: tuple[str, ...]
+    hint: str = ""
+    soft: bool = False  # a failing soft limit is a warning and keeps the op on the device
+    note: str = ""
+    parser: bool = False  # a failing parser-scope limit breaks the import: an error even with GPU fallback
+
+
+@dataclass(frozen=True)
+class OpSupport:
+    """What the target does with one ONNX op type."""
+
+    op_type: str
+    layer: str
+    status: Status
+    sources: tuple[str, ...]
+    family: str = ""
+    reason: str = ""
+    hint: str = ""
+    limits: tuple[Limit, ...] = ()
+
+
+@dataclass(frozen=True)
+class Target:
+    """A validated support table. Use `op(op_type)` for the support entry of any op type."""
+
+    name: str
+    title: str
+    device: str
+    table_version: str
+    trt_versions: str
+    opset_min: int
+    opset_max: int
+    opset_sources: tuple[str, ...]
+    limits: dict[str, dict[str, Any]]
+    sources: dict[str, dict[str, str]]
+    parser_ops: frozenset[str]
+    parser_sources: tuple[str, ...]
+    default: OpSupport
+    ops: dict[str, OpSupport] = field(repr=False)
+    path: str = ""
+
+    @property
+    def is_dla(self) -> bool:
+        return self.device == "dla"
+
+    def op(self, op_type: str) -> OpSupport:
+        """Support entry for a default-domain op type; ops the parser lacks are `unsupported`."""
+        entry = self.ops.get(op_type)
+        if entry is not None:
+            return entry
+        if op_type not in self.parser_ops:
+            return OpSupport(
+                op_type, "", "unsupported", self.parser_sources,
+                reason=f"not in the TensorRT {self.trt_versions} ONNX parser's operator list",
+            )
+        return OpSupport(op_type, self.default.layer, self.default.status, self.default.sources,
+                         reason=self.default.reason, hint=self.default.hint)
+
+    def limit_value(self, key: str, default: Any = None) -> Any:
+        entry = self.limits.get(key)
+        return default if entry is None else entry.get("value", entry.get("values", default))
+
+    def limit_sources(self, key: str) -> tuple[str, ...]:
+        return tuple(self.limits.get(key, {}).get("sources", ()))
+
+
+def list_targets() -> list[str]:
+    """Names of the bundled targets (the table files shipped with the package)."""
+    folder = resources.files(TABLE_PACKAGE)
+    return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".json"))
+
+
+def load_target(target: str | os.PathLike[str] | Target = DEFAULT_TARGET) -> Target:
+    """A bundled target by name ("orin-dla-trt10"), or a table file by path; validated."""
+    if isinstance(target, Target):
+        return target
+    text = os.fspath(target)
+    if text.endswith(".json") or os.sep in text:
+        return _load_path(os.path.abspath(text))
+    return _load_bundled(text)
+
+
+@lru_cache(maxsize=16)
+def _load_bundled(name: str) -> Target:
+    resource = resources.files(TABLE_PACKAGE).joinpath(f"{name}.json")
+    if not resource.is_file():
+        raise TargetError(f"unknown target {name!r}; available: {', '.join(list_targets())}")
+    return parse_table(json.loads(resource.read_text(encoding="utf-8")), path=f"{name}.json")
+
+
+def _load_path(path: str) -> Target:
+    try:
+        with open(path, encoding="utf-8") as fh:
+            data = json.load(fh)
+    except FileNotFoundError:
+        raise TargetError(f"target table not found: {path}") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise TargetError(f"cannot read target table {path}: {exc}") from None
+    return parse_table(data, path=path)
+
+
+def parse_table(data: Any, path: str = "<table>") -> Target:
+    """Validate a decoded table and build the `Target`; every problem is listed in one TargetError."""
+    problems: list[str] = []
+    if not isinstance(data, dict):
+        raise TargetError(f"{path}: a table must be a JSON object")
+    _unknown_keys(data, _TOP_KEYS, "", problems)
+    if data.get("schema") != 1:
+        problems.append("schema: must be 1")
+    sources = data.get("sources") or {}
+    if not isinstance(sources, dict) or not sources:
+        problems.append("sources: must be a non-empty object of citation tags")
+        sources = {}
+    device = data.get("device")
+    if device not in DEVICES:
+        problems.append(f"device: must be one of {DEVICES}")
+
+    def tags(value: Any, where: str, required: bool = True) -> tuple[str, ...]:
+        if value is None and not required:
+            return ()
+        if not isinstance(value, list) or (required and not value):
+            problems.append(f"{where}.sources: must be a non-empty list of citation tags")
+            return ()
+        for tag in value:
+            if tag not in sources:
+                problems.append(f"{where}.sources: unknown citation tag {tag!r}")
+        return tuple(value)
+
+    opset = data.get("opset") or {}
+    opset_min, opset_max = opset.get("min"), opset.get("max")
+    if not (isinstance(opset_min, int) and isinstance(opset_max, int) and 1 <= opset_min <= opset_max):
+        problems.append("opset: needs integer min <= max")
+        opset_min, opset_max = 1, 0
+    opset_sources = tags(opset.get("sources"), "opset")
+    limits = data.get("limits") or {}
+    for key in limits:
+        if key not in _TARGET_LIMITS:
+            problems.append(f"limits.{key}: unknown limit (known: {', '.join(_TARGET_LIMITS)})")
+        else:
+            tags(limits[key].get("sources"), f"limits.{key}")
+    parser = data.get("parser") or {}
+    parser_ops = parser.get("ops")
+    if not isinstance(parser_ops, list) or not all(isinstance(o, str) for o in parser_ops):
+        problems.append("parser.ops: must be a list of op type names")
+        parser_ops = []
+    parser_sources = tags(parser.get("sources"), "parser")
+    default = _parse_op("<default>", data.get("default") or {}, tags, problems)
+    ops = {name: _parse_op(name, entry, tags, problems) for name, entry in (data.get("ops") or {}).items()}
+    for name, entry in ops.items():
+        if entry.status != "unsupported" and name not in parser_ops:
+            problems.append(f"ops.{name}: status {entry.status!r} but the op is not in parser.ops")
+    if problems:
+        raise TargetError(f"{path}: invalid support table: " + "; ".join(problems))
+    return Target(
+        name=str(data.get("target", "")), title=str(data.get("title", "")), device=str(device),
+        table_version=str(data.get("table_version", "")), trt_versions=str(data.get("trt_versions", "")),
+        opset_min=opset_min, opset_max=opset_max, opset_sources=opset_sources, limits=dict(limits),
+        sources=dict(sources), parser_ops=frozenset(parser_ops), parser_sources=parser_sources,
+        default=default, ops=ops, path=path,
+    )
+
+
+def _parse_op(name: str, entry: Any, tags: Any, problems: list[str]) -> OpSupport:
+    where = f"ops.{name}"
+    if not isinstance(entry, dict):
+        problems.append(f"{where}: must be an object")
+        return OpSupport(name, "", "unsupported", ())
+    _unknown_keys(entry, _OP_KEYS, where, problems)
+    status = entry.get("status")
+    if status not in STATUSES:
+        problems.append(f"{where}.status: must be one of {STATUSES}")
+        status = "unsupported"
+    family = entry.get("family", "")
+    if family and family not in FAMILIES:
+        problems.append(f"{where}.family: must be one of {FAMILIES}")
+    if status not in ("native", "folded") and not entry.get("reason"):
+        problems.append(f"{where}.reason: an op that is not native needs a reason")
+    limits = []
+    for i, raw in enumerate(entry.get("limits") or []):
+        limits.append(_parse_limit(raw, f"{where}.limits[{i}]", tags, problems))
+    return OpSupport(
+        op_type=name, layer=str(entry.get("layer", "")), status=status,
+        sources=tags(entry.get("sources"), where), family=family, reason=str(entry.get("reason", "")),
+        hint=str(entry.get("hint", "")), limits=tuple(limits),
+    )
+
+
+def _parse_limit(raw: Any, where: str, tags: Any, problems: list[str]) -> Limit:
+    if not isinstance(raw, dict):
+        problems.append(f"{where}: must be an object")
+        return Limit("LIM114", "equal", {}, ())
+    _unknown_keys(raw, _LIMIT_KEYS, where, problems)
+    rule, check = raw.get("rule"), raw.get("check")
+    if rule not in RULES:
+        problems.append(f"{where}.rule: unknown rule id {rule!r}")
+    if check not in CHECKS:
+        problems.append(f"{where}.check: unknown check {check!r} (known: {', '.join(CHECKS)})")
+    else:
+        for param in CHECKS[check]:
+            if param not in raw:
+                problems.append(f"{where}: check {check!r} needs {param!r}")
+        if check == "range" and "min" not in raw and "max" not in raw:
+            problems.append(f"{where}: check 'range' needs 'min' or 'max'")
+        if check == "axis" and not set(raw.get("allowed", ())) <= set(AXES):
+            problems.append(f"{where}.allowed: axes must be among {AXES}")
+    severity = raw.get("severity", "error")
+    if severity not in ("error", "warning"):
+        problems.append(f"{where}.severity: must be 'error' or 'warning'")
+    scope = raw.get("scope", "device")
+    if scope not in ("device", "parser"):
+        problems.append(f"{where}.scope: must be 'device' or 'parser'")
+    meta = ("rule", "check", "sources", "hint", "severity", "scope", "note")
+    params = {k: v for k, v in raw.items() if k not in meta}
+    return Limit(
+        rule=str(rule), check=str(check), params=params, sources=tags(raw.get("sources"), where),
+        hint=str(raw.get("hint", "")), soft=severity == "warning", note=str(raw.get("note", "")),
+        parser=scope == "parser",
+    )
+
+
+def _unknown_keys(obj: dict[str, Any], allowed: set[str], where: str, problems: list[str]) -> None:
+    for key in obj:
+        if key not in allowed:
+            problems.append(f"{where + '.' if where else ''}{key}: unknown key")

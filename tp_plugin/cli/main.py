@@ -6,7 +6,6 @@ import argparse
 import importlib
 import sys
 
-from registry import RegistryError
 from tp_plugin import __version__
 
 from .errors import CLIError
@@ -15,6 +14,11 @@ COMMANDS = (
     "list_cmd",
     "show",
     "build",
+    "eval_cmd",
+    "viz",
+    "export_cmd",
+    "run_cmd",
+    "demo",
 )
 
 
@@ -36,10 +40,15 @@ def make_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     parser = make_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help and --version (0), usage errors (2): a return code, as for commands
+        return exc.code if isinstance(exc.code, int) else 2
     if getattr(args, "func", None) is None:
         parser.print_help()
         return 2
+    from registry import RegistryError  # pydantic: imported once a command runs, not for --help
+
     try:
         return int(args.func(args) or 0)
     except CLIError as exc:

@@ -1,0 +1,47 @@
+"""`tp demo`: the main job, run for real as a user would (a subprocess of the installed `tp`)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from tp_plugin.cli.main import main
+from tp_plugin.eval.jsonl import read_boxes_jsonl
+from tp_plugin.export import read_manifest
+
+TP = Path(sys.executable).parent / "tp"
+
+
+def test_demo_runs_end_to_end(tmp_path):
+    out = tmp_path / "demo"
+    done = subprocess.run([str(TP), "demo", "--out", str(out), "--frames", "10"], capture_output=True, text=True,
+                          timeout=300, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert f"wrote to {out}/:" in done.stdout and "bev.png" in done.stdout
+    assert "dense.onnx passes orin-dla-trt10 lint (0 errors), onnxruntime parity ok" in done.stdout
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["model"] == "timepillars" and summary["preset"] == "tiny"
+    assert summary["export"]["verdict"] == "pass" and summary["export"]["counts"]["error"] == 0
+    assert summary["parity"]["passed"] and summary["parity"]["steps"] == 10
+    assert summary["parity"]["worst_relative"] <= 1e-4
+    manifest = read_manifest(out / "export")
+    assert manifest["model"] == "timepillars" and manifest["lint"]["verdict"] == "pass"
+    png = (out / "bev.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
+    gt = read_boxes_jsonl(out / "ground_truth.jsonl", "gt")
+    assert len(gt) == 10
+    assert (out / "predictions.jsonl").is_file() and "PASS" in (out / "lint_dense.txt").read_text()
+    assert "# tp demo: timepillars (tiny)" in (out / "summary.md").read_text()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["demo"]  # nothing written outside --out
+
+
+def test_demo_refuses_a_foreign_folder(tmp_path, capsys):
+    (tmp_path / "thesis.tex").write_text("mine")
+    assert main(["demo", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("tp demo: error: --out") and "thesis.tex" in err and len(err.splitlines()) == 1
+    assert main(["demo", "--frames", "3", "--out", str(tmp_path / "new")]) == 2
+    assert "--frames must be in [10, 200]" in capsys.readouterr().err
+    assert not (tmp_path / "new").exists()

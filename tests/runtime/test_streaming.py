@@ -1,0 +1,103 @@
+"""StreamingDetector on exported tiny models: boxes, carried state, resets, past-scan windows."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tp_plugin.data.types import CLASS_NAMES, Scan
+from tp_plugin.runtime import BreakPolicy, StreamingDetector
+from tp_plugin.runtime.sources import synthetic_sequence
+
+
+@pytest.fixture(scope="module")
+def scans() -> list[Scan]:
+    from tp_plugin.data.types import BevGrid
+
+    return synthetic_sequence(6, seed=3, grid=BevGrid((0.0, 25.6), (-12.8, 12.8))).scans
+
+
+def check_boxes(boxes) -> None:
+    assert boxes.score is not None
+    for arr in (boxes.center, boxes.size, boxes.yaw, boxes.score):
+        assert np.all(np.isfinite(arr))
+    assert np.all(boxes.size > 0) and np.all((boxes.score >= 0) & (boxes.score <= 1))
+    assert np.all((boxes.label >= 0) & (boxes.label < len(CLASS_NAMES)))
+
+
+def test_streams_a_sequence_with_state_carried(builtin_model, exported, scans):
+    _, folder = exported(builtin_model)
+    detector = StreamingDetector(folder, threads=1)
+    total = 0
+    previous_state = None
+    for k, scan in enumerate(scans):
+        out = detector.infer(scan)
+        info = detector.last
+        assert info.reset == (k == 0) and info.index == k
+        assert set(info.latency_ms) >= {"prepare", "encoder", "dense"}
+        if detector.recurrent:
+            if k == 0:
+                assert not out["h_prev"].any()  # a reset feeds the zero state
+            else:
+                np.testing.assert_array_equal(out["h_prev"], previous_state)  # carried, untouched
+            previous_state = detector.state
+            assert previous_state is out["h_new"] and np.abs(previous_state).max() > 0
+        else:
+            assert detector.state is None
+    detector.reset()
+    for scan in scans:
+        boxes = detector.step(scan)
+        check_boxes(boxes)
+        total += len(boxes)
+        assert set(detector.last.latency_ms) == {"prepare", "encoder", "dense", "postprocess", "total"}
+    assert total > 0  # the spread-weight test model does fire
+
+
+def test_breaks_reset_the_state(builtin_model, exported, scans):
+    _, folder = exported(builtin_model)
+    detector = StreamingDetector(folder, threads=1, breaks=BreakPolicy(max_time_gap_s=0.15))
+    detector.infer(scans[0])
+    detector.infer(scans[1])
+    assert not detector.last.reset
+    late = Scan(scans[2].points, scans[2].timestamp + 0.2, scans[2].pose)  # 0.3 s after scans[1]
+    out = detector.infer(late)
+    assert detector.last.reset and "time gap" in detector.last.reason
+    if detector.recurrent:
+        assert not out["h_prev"].any()
+    jumped = scans[3].pose.copy()
+    jumped[0, 3] += 50.0
+    out = detector.infer(Scan(scans[3].points, late.timestamp + 0.1, jumped))
+    assert detector.last.reset and "pose jump" in detector.last.reason
+    out = detector.infer(Scan(scans[4].points, late.timestamp + 0.2, jumped), force_reset="skipped file")
+    assert detector.last.reset and detector.last.reason == "skipped file"
+
+
+def test_past_scan_window_follows_the_stream(exported, scans):
+    """mf_pointpillars aggregates the current scan with its 2 predecessors, only within a sequence."""
+    _, folder = exported("mf_pointpillars")
+    detector = StreamingDetector(folder, threads=1)
+    counts = []
+    for scan in scans[:3]:
+        out = detector.infer(scan)
+        lags = out["points"][0, out["mask"][0], 4]
+        counts.append(len(np.unique(np.round(lags, 3))))
+    assert counts == [1, 2, 3]
+    np.testing.assert_allclose(np.unique(np.round(lags, 3)), [0.0, 0.1, 0.2], atol=1e-3)
+    detector.infer(Scan(scans[3].points, scans[3].timestamp + 5.0, scans[3].pose))  # a gap: window restarts
+    out = detector.infer(Scan(scans[4].points, scans[4].timestamp + 5.0, scans[4].pose))
+    assert len(np.unique(np.round(out["points"][0, out["mask"][0], 4], 3))) == 2
+
+
+def test_state_changes_the_output(builtin_model, exported, scans):
+    """The carried state matters: the same scan after a history differs from the same scan after a reset."""
+    model, folder = exported(builtin_model)
+    detector = StreamingDetector(folder, threads=1)
+    for scan in scans[:4]:
+        carried = detector.infer(scan)
+    detector.reset()
+    fresh = detector.infer(scans[3])
+    change = np.abs(carried["cls_logits"] - fresh["cls_logits"]).max()
+    if getattr(model, "recurrent", False) or getattr(model, "num_scans", 1) > 1:
+        assert change > 1e-3  # hidden state or past-scan window
+    else:
+        assert change == 0.0  # single scan, no memory: a reset changes nothing

@@ -1,0 +1,149 @@
+"""`tp export MODEL --out DIR`: encoder.onnx + dense.onnx, linted for the target, shipped with a manifest.
+
+Exit 0: DIR holds the two graphs and manifest.json. Exit 1: dense.onnx fails the target's lint;
+the report is printed and nothing is written. Exit 2: bad input (one line on stderr).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from .errors import CLIError
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser(
+        "export", help="export a model to ONNX (encoder.onnx + dense.onnx) through the DLA ship gate",
+        description="Exports the two graphs with static shapes (batch 1), opset 18 and embedded weights, lints "
+                    "dense.onnx for the target and writes DIR (graphs + manifest.json) only if it passes.")
+    p.add_argument("model", help="registered model name (see `tp list`)")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--preset", default=None, help="a named preset, e.g. tiny or zod-120m")
+    src.add_argument("--config", default=None, metavar="FILE", help="JSON config of the model ({'type': MODEL, ...})")
+    p.add_argument("--checkpoint", default=None, metavar="FILE", help="weights to load (a torch state dict file)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory (written only on a pass)")
+    p.add_argument("--target", default=None, help="lint target of dense.onnx (default orin-dla-trt10)")
+    p.add_argument("--allow-gpu-fallback", action="store_true",
+                   help="let documented GPU fallbacks through (the linter's partition limits still apply)")
+    p.add_argument("--opset", type=int, default=None, help="ONNX opset (default 18, the lowest the encoder needs)")
+    p.set_defaults(func=run)
+
+
+def model_config(name: str, preset: str | None, config_file: str | None) -> dict[str, Any]:
+    """The full config dict for MODEL from a preset, a JSON file, or the model's defaults."""
+    from tp_plugin import registries
+
+    registries.load_builtins()
+    reg = registries.MODELS
+    if config_file is None:
+        return reg.preset_config(name, preset) if preset else reg.default_config(name)
+    from .build import read_json
+
+    cfg = read_json(config_file)
+    if not isinstance(cfg, dict):
+        raise CLIError(f"{config_file}: a model config must be a JSON object")
+    cfg = dict(cfg)
+    kind = cfg.setdefault("type", name)
+    if kind != name:
+        raise CLIError(f"{config_file}: config is for model {kind!r}, not {name!r}")
+    return cfg
+
+
+def load_checkpoint(model: Any, path: str) -> None:
+    """Load a state dict (or {"model"|"state_dict": state dict, ...}) into model; CLIError on mismatch."""
+    import torch
+
+    file = Path(path)
+    if not file.is_file():
+        raise CLIError(f"{path}: no such checkpoint file")
+    try:
+        data = torch.load(file, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises pickle, zip and runtime errors for bad files
+        raise CLIError(f"{path}: not a torch checkpoint ({type(exc).__name__})") from None
+    if isinstance(data, dict):
+        for key in ("model", "state_dict", "model_state"):
+            if isinstance(data.get(key), dict):
+                data = data[key]
+                break
+    if not isinstance(data, dict) or not all(isinstance(v, torch.Tensor) for v in data.values()):
+        raise CLIError(f"{path}: holds no state dict of tensors")
+    expected = model.state_dict()
+    missing = [k for k in expected if k not in data]
+    extra = [k for k in data if k not in expected]
+    if missing or extra:
+        raise CLIError(f"{path}: does not fit the model ({len(missing)} missing keys, e.g. "
+                       f"{missing[:1]}; {len(extra)} unexpected, e.g. {extra[:1]})")
+    wrong = [k for k, v in data.items() if tuple(v.shape) != tuple(expected[k].shape)]
+    if wrong:
+        k = wrong[0]
+        raise CLIError(f"{path}: does not fit the model ({len(wrong)} tensors of the wrong shape, e.g. {k} "
+                       f"{tuple(data[k].shape)} instead of {tuple(expected[k].shape)})")
+    model.load_state_dict(data, strict=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    from constraints.errors import LintError, TargetError
+    from tp_plugin import registries
+    from tp_plugin.export import DEFAULT_TARGET, OPSET, DestinationError, ExportFailure, export
+    from tp_plugin.export.staging import check_destination
+
+    target = args.target or DEFAULT_TARGET
+    opset = OPSET if args.opset is None else args.opset
+    if opset < OPSET:
+        raise CLIError(f"--opset {opset}: the encoder's scatter-max needs opset >= {OPSET}")
+    out = Path(args.out)
+    try:
+        check_destination(out.absolute())
+    except DestinationError as exc:
+        raise CLIError(f"--out: {exc}") from None
+    _check_target(target)
+    model = registries.MODELS.build(model_config(args.model, args.preset, args.config))
+    if args.checkpoint:
+        load_checkpoint(model, args.checkpoint)
+    try:
+        result = export(model, out, target=target, allow_gpu_fallback=args.allow_gpu_fallback,
+                        preset=args.preset, opset=opset, checkpoint=args.checkpoint)
+    except LintError as exc:
+        print(exc.report.to_text())
+        raise CLIError(f"refused: dense.onnx fails {target} ({exc.report.counts()['error']} error(s)); "
+                       f"nothing written to {out}", code=1) from None
+    except (DestinationError, TargetError) as exc:
+        raise CLIError(str(exc)) from None
+    except ExportFailure as exc:
+        raise CLIError(str(exc), code=1) from None
+    print(format_result(result, args.model, args.preset))
+    return 0
+
+
+def _check_target(target: str) -> None:
+    """CLIError naming the known targets unless `target` is one."""
+    from constraints.errors import TargetError
+    from constraints.targets import load_target
+
+    try:
+        load_target(target)
+    except TargetError as exc:
+        raise CLIError(str(exc)) from None
+
+
+def format_result(result: Any, name: str, preset: str | None) -> str:
+    """A few lines: where it went, each graph's I/O and size, the lint verdict."""
+
+    def io(specs: list[dict[str, Any]]) -> str:
+        return ", ".join(f"{t['name']} {tuple(t['shape'])}" for t in specs)
+
+    m = result.manifest
+    lines = [f"exported {name}{f' (preset {preset})' if preset else ''} to {result.directory}"]
+    for file, spec in m["graphs"].items():
+        size = m["files"][file]["bytes"] / 1e6
+        lines.append(f"  {file:<13} {io(spec['inputs'])} -> {io(spec['outputs'])}  [{size:.1f} MB, "
+                     f"sha256 {m['files'][file]['sha256'][:12]}]")
+    counts = result.report.counts()
+    lines.append(f"lint dense.onnx for {m['target']}: {result.report.verdict} ({counts['error']} errors, "
+                 f"{counts['warning']} warnings, {counts['info']} info)"
+                 + (" with GPU fallback allowed" if m["allow_gpu_fallback"] else ""))
+    lines.append(f"manifest: {result.directory / 'manifest.json'}")
+    return "\n".join(lines)
+

@@ -1,0 +1,169 @@
+"""The ship gate: export both graphs, lint dense.onnx for the target, write DIR only if it passes.
+
+`export(model, out, target=...)` stages the export in a hidden sibling folder of ``out``, lints
+``dense.onnx`` with the `constraints` linter, and on a pass writes ``manifest.json`` (model,
+config, preset, opset, target, lint verdict and findings, sha256 of every file, versions) and
+renames the folder onto ``out``. On a fail it removes the staging folder and raises the linter's
+`LintError`, whose ``.report`` holds every finding: nothing is written to ``out``.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from torch import nn
+
+from tp_plugin import __version__
+
+from .graphs import DENSE_FILE, ENCODER_FILE, OPSET, GraphSpec, export_graphs, is_recurrent
+from .manifest import FORMAT, FORMAT_VERSION, MANIFEST_NAME, file_entries, sha256_file, write_json_atomic
+from .staging import StagedDir
+
+if TYPE_CHECKING:
+    from constraints import Report
+
+DEFAULT_TARGET = "orin-dla-trt10"
+ENCODER_TARGET = "gpu-trt10"
+"""The encoder (scatter, gathers) is meant for the GPU; it is linted for this target, for the record only."""
+
+
+@dataclass(frozen=True)
+class ExportResult:
+    """What a passing export wrote: the directory, its manifest and the dense graph's lint report."""
+
+    directory: Path
+    manifest: dict[str, Any]
+    report: Report
+    encoder_report: Report | None
+    graphs: dict[str, GraphSpec]
+
+
+def model_identity(model: nn.Module) -> tuple[str, dict[str, Any] | None]:
+    """(registered name, full config) of a registry-built model; (class name, None) otherwise."""
+    config = getattr(model, "config", None)
+    if isinstance(config, dict) and isinstance(config.get("type"), str):
+        return config["type"], dict(config)
+    return type(model).__name__, None
+
+
+def grid_dict(g: Any) -> dict[str, Any]:
+    return {"x_range": list(g.x_range), "y_range": list(g.y_range), "z_range": list(g.z_range),
+            "cell_size": g.cell_size}
+
+
+def runtime_spec(model: nn.Module) -> dict[str, Any]:
+    """What the streaming runtime needs besides the graphs: grids, N_t, point columns, the state mode.
+
+    `state`: "none" (single pass), "hidden" (h_new is fed back as h_prev with the next scan's ego
+    map) or "window" (TimePillars' `preprocessing` motion: the last `window` clouds, moved into the
+    current frame, run through the graphs from a zero state every frame). `input_scans` scans are
+    aggregated into one encoder input (multi-frame models, with a time-lag column).
+    """
+    recurrent = is_recurrent(model)
+    window = recurrent and bool(getattr(model, "preprocessing", False))
+    spec: dict[str, Any] = {
+        "grid": grid_dict(model.grid),
+        "head_grid": grid_dict(model.head_grid),
+        "n_points": int(model.n_points),
+        "point_dims": int(model.point_dims),
+        "input_scans": 1 if recurrent else int(getattr(model, "num_scans", 1)),
+        "time_lag": int(model.point_dims) == 5,
+        "recurrent": recurrent,
+        "state": "window" if window else ("hidden" if recurrent else "none"),
+    }
+    if recurrent:
+        spec["state_shape"] = list(model.zero_state(1).shape)
+        spec["memory_grid"] = grid_dict(model.memory_grid)
+    if window:
+        spec["window"] = int(model.num_scans)
+    return spec
+
+
+def lint_summary(report: Report) -> dict[str, Any]:
+    """The manifest's record of one lint run: verdict, counts, the linter's summary and every finding."""
+    return {
+        "target": report.target,
+        "verdict": report.verdict,
+        "counts": report.counts(),
+        "summary": report.summary,
+        "table_version": report.table_version,
+        "findings": [{k: f.to_dict()[k] for k in ("rule", "severity", "node", "op_type", "message")}
+                     for f in report.findings],
+    }
+
+
+def _versions() -> dict[str, str]:
+    import onnx
+    import torch
+
+    out = {"tp-plugin": __version__, "torch": torch.__version__, "onnx": onnx.__version__}
+    try:
+        import onnxruntime
+
+        out["onnxruntime"] = onnxruntime.__version__
+    except ImportError:  # pragma: no cover - a dependency; only its version is recorded
+        pass
+    return out
+
+
+def export(
+    model: nn.Module,
+    out: str | os.PathLike[str],
+    *,
+    target: str = DEFAULT_TARGET,
+    allow_gpu_fallback: bool = False,
+    preset: str | None = None,
+    opset: int = OPSET,
+    checkpoint: str | os.PathLike[str] | None = None,
+) -> ExportResult:
+    """Export `model` to `out` if its dense graph passes `target`; raise constraints.LintError if not.
+
+    `preset` and `checkpoint` are recorded in the manifest (the checkpoint must already be loaded
+    into `model`). Raises DestinationError (staging) before any work if `out` cannot be written,
+    and ExportFailure if torch.onnx cannot export a graph.
+    """
+    from constraints import lint
+
+    name, config = model_identity(model)
+    staged = StagedDir(out)
+    with staged as staging:
+        graphs = export_graphs(model, staging, opset=opset)
+        report = lint(str(staging / DENSE_FILE), target=target, allow_gpu_fallback=allow_gpu_fallback)
+        report = _renamed(report, DENSE_FILE)
+        report.raise_for_verdict()  # LintError: the staging folder is removed on the way out
+        encoder_report = _renamed(lint(str(staging / ENCODER_FILE), target=ENCODER_TARGET,
+                                       allow_gpu_fallback=True), ENCODER_FILE)
+        manifest = {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "model": name,
+            "preset": preset,
+            "config": config,
+            "checkpoint": None if checkpoint is None else {
+                "file": Path(checkpoint).name, "sha256": sha256_file(checkpoint)},
+            "opset": opset,
+            "target": target,
+            "allow_gpu_fallback": allow_gpu_fallback,
+            "lint": lint_summary(report),
+            "encoder_lint": lint_summary(encoder_report),
+            "files": file_entries(staging),
+            "graphs": {file: spec.to_dict() for file, spec in graphs.items()},
+            "runtime": runtime_spec(model),
+            "package_version": __version__,
+            "versions": _versions(),
+            "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        }
+        write_json_atomic(staging / MANIFEST_NAME, manifest)
+        directory = staged.publish()
+    return ExportResult(directory, manifest, report, encoder_report, graphs)
+
+
+def _renamed(report: Report, name: str) -> Report:
+    """The report with its model path shown as the shipped file name (not the staging folder)."""
+    import dataclasses
+
+    return dataclasses.replace(report, model=name)

@@ -1,0 +1,53 @@
+"""One exported graph on onnxruntime, with its I/O checked against the export manifest."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+DTYPES = {"float32": np.float32, "bool": np.bool_}
+
+
+class GraphSession:
+    """An onnxruntime session of one graph file, fed and read by name.
+
+    `spec` is the manifest's entry for the graph ({"inputs": [{"name", "shape", "dtype"}], "outputs"}).
+    The session's own I/O must match it, and every feed is checked for shape and dtype.
+    """
+
+    def __init__(self, path: str | Path, spec: dict[str, Any], threads: int | None = None,
+                 providers: list[str] | None = None) -> None:
+        import onnxruntime as ort
+
+        self.path = Path(path)
+        options = ort.SessionOptions()
+        options.log_severity_level = 3
+        if threads is not None:
+            options.intra_op_num_threads = threads
+            options.inter_op_num_threads = 1
+        self.session = ort.InferenceSession(str(self.path), options,
+                                            providers=providers or ["CPUExecutionProvider"])
+        self.inputs = {t["name"]: (tuple(t["shape"]), t["dtype"]) for t in spec["inputs"]}
+        self.outputs = [t["name"] for t in spec["outputs"]]
+        got_in = [i.name for i in self.session.get_inputs()]
+        got_out = [o.name for o in self.session.get_outputs()]
+        if got_in != list(self.inputs) or got_out != self.outputs:
+            raise ValueError(f"{self.path.name}: graph I/O {got_in} -> {got_out} does not match the manifest "
+                             f"{list(self.inputs)} -> {self.outputs}")
+
+    def input_shape(self, name: str) -> tuple[int, ...]:
+        return self.inputs[name][0]
+
+    def run(self, **feeds: np.ndarray) -> dict[str, np.ndarray]:
+        """Outputs by name for inputs by name (each must have the graph's exact static shape and dtype)."""
+        if set(feeds) != set(self.inputs):
+            raise ValueError(f"{self.path.name}: expected inputs {sorted(self.inputs)}, got {sorted(feeds)}")
+        arrays = {}
+        for name, (shape, dtype) in self.inputs.items():
+            arr = np.ascontiguousarray(feeds[name], dtype=DTYPES[dtype])
+            if arr.shape != shape:
+                raise ValueError(f"{self.path.name}: input {name!r} must have shape {shape}, got {arr.shape}")
+            arrays[name] = arr
+        return dict(zip(self.outputs, self.session.run(self.outputs, arrays), strict=True))

@@ -45,12 +45,25 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _check_output(path: str) -> None:
+    """Fail before linting when the report could not be written to `path`."""
+    if os.path.isdir(path):
+        raise _UsageError(f"--output {path} is a directory; name a file")
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise _UsageError(f"--output: folder {folder} does not exist")
+
+
 def _write_atomic(path: str, text: str) -> None:
+    """Temp file in the same folder, then os.replace; usual permissions (0o666 minus the umask)."""
     folder = os.path.dirname(os.path.abspath(path))
     fd, tmp = tempfile.mkstemp(prefix=".tp-lint-", suffix=".tmp", dir=folder)
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as fh:
             fh.write(text)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -88,6 +101,8 @@ def _run(argv: list[str]) -> int:
         return EXIT_PASS
     if not args.model:
         raise _UsageError("the following argument is required: model")
+    if args.output:
+        _check_output(args.output)
     from constraints.lint import lint
 
     report = lint(args.model, target=args.target, allow_gpu_fallback=args.allow_gpu_fallback,
@@ -101,9 +116,19 @@ def _run(argv: list[str]) -> int:
         if args.format != "text":
             print(report.to_text().splitlines()[-1], file=sys.stderr)
     else:
-        sys.stdout.write(text)
-        sys.stdout.flush()
+        try:
+            sys.stdout.write(text)
+            sys.stdout.flush()
+        except BrokenPipeError:  # the reader stopped early (| head): the verdict still decides the exit code
+            _drop_stdout()
     return report.exit_code()
+
+
+def _drop_stdout() -> None:
+    """Point stdout at /dev/null so that the interpreter's final flush does not fail again."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    os.close(devnull)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -122,8 +147,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted", file=sys.stderr)
         return 130
-    except BrokenPipeError:
-        return EXIT_USAGE
+    except BrokenPipeError:  # a listing cut short by its reader
+        _drop_stdout()
+        return EXIT_PASS
     except SystemExit as exc:  # argparse --help
         return int(exc.code or 0) if isinstance(exc.code, int) else EXIT_USAGE
     except Exception as exc:  # never a traceback at the CLI; TP_LINT_DEBUG=1 re-raises

@@ -205,42 +205,79 @@ def _constant_tensor(node: NodeProto) -> TensorProto | None:
     return None
 
 
-def _topological_order(nodes: list[NodeProto], producer: dict[str, int]) -> tuple[list[int], set[int]]:
-    """Kahn's algorithm over node dependencies; nodes left over sit on (or behind) a cycle."""
-    indegree = [0] * len(nodes)
-    children: list[list[int]] = [[] for _ in nodes]
-    self_loops: set[int] = set()
-    for i, node in enumerate(nodes):
-        parents = {producer[t] for t in node.input if t in producer and producer[t] != i}
-        if any(producer.get(t) == i for t in node.input if t):
-            indegree[i] += 1  # a node that reads its own output is a cycle of one
-            self_loops.add(i)
-        for p in parents:
-            children[p].append(i)
-        indegree[i] += len(parents)
-    queue = deque(i for i, d in enumerate(indegree) if d == 0)
+def _kahn(members: set[int], succ: dict[int, list[int]]) -> list[int]:
+    """Kahn's algorithm on the subgraph `members`: the nodes it can order (lowest index first among
+    ready nodes). An edge i -> i is a cycle of one, so such a node is never ordered."""
+    indegree = dict.fromkeys(members, 0)
+    for i in members:
+        for c in succ[i]:
+            if c in members:
+                indegree[c] += 1
+    queue = deque(i for i in sorted(members) if indegree[i] == 0)
     order: list[int] = []
     while queue:
         i = queue.popleft()
         order.append(i)
-        for c in children[i]:
-            indegree[c] -= 1
-            if indegree[c] == 0:
-                queue.append(c)
-    left = set(range(len(nodes))) - set(order)
-    # peel nodes that only lie downstream of a cycle: what remains is on a cycle
-    succ = {i: [c for c in children[i] if c in left] + ([i] if i in self_loops else []) for i in left}
-    outdeg = {i: len(s) for i, s in succ.items()}
-    preds: dict[int, list[int]] = {i: [] for i in left}
-    for i, cs in succ.items():
-        for c in cs:
-            preds[c].append(i)
-    stack = [i for i, d in outdeg.items() if d == 0]
-    while stack:
-        i = stack.pop()
-        left.discard(i)
-        for p in preds[i]:
-            outdeg[p] -= 1
-            if outdeg[p] == 0:
-                stack.append(p)
-    return order, left
+        for c in succ[i]:
+            if c in members:
+                indegree[c] -= 1
+                if indegree[c] == 0:
+                    queue.append(c)
+    return order
+
+
+def _on_cycles(members: set[int], succ: dict[int, list[int]]) -> set[int]:
+    """The members that lie on a cycle: in a strongly connected component of two or more nodes, or
+    with an edge to themselves (Tarjan's algorithm, iterative, on the subgraph `members`)."""
+    index: dict[int, int] = {}
+    low: dict[int, int] = {}
+    stack: list[int] = []
+    on_stack: set[int] = set()
+    found: set[int] = set()
+    for root in sorted(members):
+        if root in index:
+            continue
+        work = [(root, iter(succ[root]))]
+        index[root] = low[root] = len(index)
+        stack.append(root)
+        on_stack.add(root)
+        while work:
+            node, children = work[-1]
+            child = next((c for c in children if c in members), None)
+            if child is not None:
+                if child not in index:
+                    index[child] = low[child] = len(index)
+                    stack.append(child)
+                    on_stack.add(child)
+                    work.append((child, iter(succ[child])))
+                elif child in on_stack:
+                    low[node] = min(low[node], index[child])
+                continue
+            work.pop()
+            if work:
+                low[work[-1][0]] = min(low[work[-1][0]], low[node])
+            if low[node] == index[node]:
+                component = []
+                while True:
+                    top = stack.pop()
+                    on_stack.discard(top)
+                    component.append(top)
+                    if top == node:
+                        break
+                if len(component) > 1 or node in succ[node]:
+                    found.update(component)
+    return found
+
+
+def _topological_order(nodes: list[NodeProto], producer: dict[str, int]) -> tuple[list[int], set[int]]:
+    """A topological order of the nodes, and the nodes on a cycle.
+
+    Kahn's algorithm leaves out the nodes on a cycle or downstream of one; of those, the ones on a
+    cycle are found by their strongly connected components.
+    """
+    children: dict[int, list[int]] = {i: [] for i in range(len(nodes))}
+    for i, node in enumerate(nodes):
+        for p in sorted({producer[t] for t in node.input if t in producer}):  # p == i: reads its own output
+            children[p].append(i)
+    order = _kahn(set(children), children)
+    return order, _on_cycles(set(children) - set(order), children)

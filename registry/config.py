@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import typing
 from collections.abc import Mapping
 from typing import TYPE_CHECKING, Annotated, Any
 
@@ -12,7 +13,9 @@ from pydantic import (
     PrivateAttr,
     SerializeAsAny,
     ValidationError,
+    ValidationInfo,
     WithJsonSchema,
+    field_validator,
 )
 
 from .errors import ConfigError, RegistryError, suggest
@@ -22,15 +25,49 @@ if TYPE_CHECKING:
 
 
 class ConfigModel(BaseModel):
-    """Base of every config: unknown keys are errors, values are immutable, assignment re-validates."""
+    """Base of every config: unknown keys are errors, values are immutable, numbers are finite.
 
-    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+    A config that needs infinities (an open-ended range) sets ``allow_inf_nan=True`` in its own
+    ``model_config``. Booleans are refused where a number is expected (pydantic would read
+    ``true`` as 1).
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False)
     _type: str | None = PrivateAttr(default=None)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_bool_for_numbers(cls, value: Any, info: ValidationInfo) -> Any:
+        field = cls.model_fields.get(info.field_name or "")
+        if field is not None and _contains_bool(value) and _wants_number_not_bool(field.annotation):
+            raise ValueError("expected a number, not a boolean")
+        return value
 
     @property
     def type_name(self) -> str | None:
         """The registry entry this config was validated for, if any."""
         return self._type
+
+
+def _leaf_types(annotation: Any) -> set[Any]:
+    """The types a (possibly generic or union) annotation is built from."""
+    args = typing.get_args(annotation)
+    if not args:
+        return {annotation}
+    return set().union(*(_leaf_types(a) for a in args if a is not Ellipsis))
+
+
+def _wants_number_not_bool(annotation: Any) -> bool:
+    leaves = _leaf_types(annotation)
+    return bool not in leaves and (int in leaves or float in leaves)
+
+
+def _contains_bool(value: Any) -> bool:
+    if isinstance(value, bool):
+        return True
+    if isinstance(value, Mapping):
+        return any(_contains_bool(v) for v in value.values())
+    return isinstance(value, (list, tuple)) and any(_contains_bool(v) for v in value)
 
 
 class _ComponentMarker:
@@ -97,7 +134,7 @@ def pydantic_issues(exc: ValidationError, model: type[BaseModel], path: str) -> 
             key = str(loc[-1])
             msg = f"unknown key {key!r}{suggest(key, _fields_at(model, loc[:-1]))}"
         else:
-            msg = err["msg"]
+            msg = err["msg"].removeprefix("Value error, ")
             shown = repr(err.get("input"))
             if err["type"] != "missing" and "input" in err and not isinstance(err["input"], Mapping) \
                     and len(shown) <= 80:

@@ -13,13 +13,15 @@ class RegistryError(Exception):
 class UnknownEntryError(RegistryError, LookupError):
     """A `type` (or name) that no entry of the registry has."""
 
-    def __init__(self, registry: str, name: str, available: Iterable[str], path: str = "") -> None:
+    def __init__(
+        self, registry: str, name: str, available: Iterable[str], path: str = "", what: str = "type"
+    ) -> None:
         self.registry, self.name, self.available = registry, name, sorted(available)
         close = difflib.get_close_matches(name, self.available, n=3, cutoff=0.5)
         where = f"{path}: " if path else ""
-        hint = f"; did you mean {', '.join(repr(c) for c in close)}?" if close else ""
+        hint = f"; did you mean {', '.join(repr(c) for c in close)}?" if close else "."
         names = ", ".join(self.available) or "(none)"
-        super().__init__(f"{where}unknown {registry} type {name!r}{hint} Available: {names}")
+        super().__init__(f"{where}unknown {registry} {what} {name!r}{hint} Available: {names}")
 
 
 class DuplicateEntryError(RegistryError):

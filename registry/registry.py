@@ -175,17 +175,29 @@ class Registry:
         if not isinstance(cfg, Mapping):
             raise ConfigError([(path, f"expected a mapping with a 'type' key, got {type(cfg).__name__}")])
         data = dict(cfg)
+        if "type" in data and not isinstance(data["type"], str):
+            got = type(data["type"]).__name__
+            raise ConfigError([(f"{path}.type", f"must be a string naming a {self.kind}, got {got}")])
         type_name = data.pop("type", None)
-        if not isinstance(type_name, str):
-            keys = suggest("type", [k for k in data if isinstance(k, str)])
-            raise ConfigError([(path, f"missing the 'type' key naming a {self.kind}{keys}")])
+        if type_name is None:
+            typo = next((k for k in data if isinstance(k, str) and suggest(k, ["type"])), None)
+            hint = f" (found {typo!r}: a typo of 'type'?)" if typo else ""
+            raise ConfigError([(path, f"missing the 'type' key naming a {self.kind}{hint}")])
         entry = self.get(type_name, path=f"{path}.type")
         return validate_entry_config(entry.config, copy.deepcopy(data), path, type_name)
 
     def build(self, cfg: Mapping[str, Any] | ConfigModel) -> Any:
-        """Validate, then build. The object gets `.config`, the full config with defaults filled in."""
+        """Validate, then build. The object gets `.config`, the full config with defaults filled in.
+
+        A ValueError the builder raises becomes a ConfigError naming the entry.
+        """
         validated = self.validate(cfg)
-        obj = self.get(validated.type_name).builder(validated)
+        try:
+            obj = self.get(validated.type_name).builder(validated)
+        except RegistryError:
+            raise
+        except ValueError as exc:  # a constructor refusing a value the config model let through
+            raise ConfigError([(self.kind, f"{validated.type_name} cannot be built: {exc}")]) from exc
         with contextlib.suppress(AttributeError):  # objects that refuse attributes keep no config
             obj.config = to_dict(validated)
         return obj
@@ -198,7 +210,7 @@ class Registry:
         """The full config of a named preset: its overrides on top of the defaults, validated."""
         entry = self.get(name)
         if preset not in entry.presets:
-            raise UnknownEntryError(f"{name} preset", preset, entry.presets)
+            raise UnknownEntryError(name, preset, entry.presets, what="preset")
         merged = deep_merge(self.default_config(name), entry.presets[preset])
         return to_dict(self.validate(merged))
 

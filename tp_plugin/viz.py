@@ -8,31 +8,30 @@ and the PNG is written atomically (temp file in the same folder, then os.replace
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
 
+from .atomic import write_bytes_atomic
 from .data.transforms import relative_transform, transform_points
 from .data.types import CLASS_NAMES, Boxes, Frame, Scan
+from .postprocess import rotated_iou
 
 CLASS_COLORS: dict[str, str] = {"Vehicle": "#1f57d6", "VulnerableVehicle": "#d62728", "Pedestrian": "#1e9e3a"}
 """As in the paper's figure: vehicles blue, vulnerable vehicles (cyclists) red, pedestrians green."""
 
 ColorBy = Literal["height", "age"]
+MAX_RASTER_CELLS = 4000
+"""Raster cells along the longer side of the view, at most (the figure is about 1,500 pixels wide)."""
+MAX_RINGS = 20
 
 
 def box_corners(boxes: Boxes) -> np.ndarray:
     """(M, 5, 2) closed BEV outlines: front-left, front-right, rear-right, rear-left, front-left."""
-    hl, hw = boxes.size[:, 0] / 2, boxes.size[:, 1] / 2
-    local = np.stack([np.stack([hl, hw], 1), np.stack([hl, -hw], 1), np.stack([-hl, -hw], 1),
-                      np.stack([-hl, hw], 1), np.stack([hl, hw], 1)], axis=1)
-    c, s = np.cos(boxes.yaw)[:, None], np.sin(boxes.yaw)[:, None]
-    x = boxes.center[:, None, 0] + c * local[..., 0] - s * local[..., 1]
-    y = boxes.center[:, None, 1] + s * local[..., 0] + c * local[..., 1]
-    return np.stack([x, y], axis=-1)
+    corners = rotated_iou.box_corners(rotated_iou.bev_boxes(boxes))  # front-left, then counter-clockwise
+    return corners[:, [0, 3, 2, 1, 0]]
 
 
 def bev_raster(key: Scan, past: Sequence[Scan], x_range: tuple[float, float], y_range: tuple[float, float],
@@ -80,11 +79,15 @@ def render_bev(
 
     if color_by not in ("height", "age"):
         raise ValueError(f"color_by must be 'height' or 'age', got {color_by!r}")
-    if not (x_range[0] < x_range[1] and y_range[0] < y_range[1] and resolution > 0):
+    finite = bool(np.isfinite([*x_range, *y_range, resolution]).all())
+    if not (finite and x_range[0] < x_range[1] and y_range[0] < y_range[1] and resolution > 0):
         raise ValueError(f"bad view: x_range {x_range}, y_range {y_range}, resolution {resolution}")
+    extent = max(x_range[1] - x_range[0], y_range[1] - y_range[0])
+    resolution = max(resolution, extent / MAX_RASTER_CELLS)  # a huge view gets coarser cells, not huge memory
     image = bev_raster(key, past, x_range, y_range, resolution, color_by)
     width = 12.0
-    height = width * (y_range[1] - y_range[0]) / (x_range[1] - x_range[0]) + 0.9
+    aspect = (y_range[1] - y_range[0]) / (x_range[1] - x_range[0])
+    height = width * min(max(aspect, 0.1), 4.0) + 0.9  # a very thin view keeps a sane figure size
     fig = Figure(figsize=(width + 1.6, height), dpi=110)
     ax = fig.add_axes((0.06, 0.07, 0.80, 0.86))
     if color_by == "height":
@@ -143,12 +146,25 @@ def render_frame(out: str | os.PathLike[str], frame: Frame, pred: Boxes | None =
     return render_bev(out, frame.key, past, frame.boxes, pred, title=title, **kwargs)
 
 
-def _range_rings(ax, x_range, y_range, step: float) -> None:
+def ring_radii(x_range: tuple[float, float], y_range: tuple[float, float], step: float,
+               max_rings: int = MAX_RINGS) -> np.ndarray:
+    """Radii (multiples of `step`) of the range rings that cross the view; a wider step (1, 2 or 5
+    times a power of ten) when `step` would give more than `max_rings`."""
     if step <= 0:
-        return
+        return np.zeros(0)
     far = float(np.hypot(max(abs(x_range[0]), abs(x_range[1])), max(abs(y_range[0]), abs(y_range[1]))))
+    near = float(np.hypot(max(x_range[0], 0.0, -x_range[1]), max(y_range[0], 0.0, -y_range[1])))
+    if (far - near) / step > max_rings:
+        wanted = (far - near) / max_rings
+        power = 10.0 ** np.floor(np.log10(wanted))
+        step = float(next(m * power for m in (1, 2, 5, 10) if m * power >= wanted))
+    first = max(np.ceil(near / step), 1.0) * step
+    return np.arange(first, far + 1e-9 * far, step)
+
+
+def _range_rings(ax, x_range, y_range, step: float) -> None:
     theta = np.linspace(0, 2 * np.pi, 361)
-    for r in np.arange(step, far + 1e-9, step):
+    for r in ring_radii(x_range, y_range, step):
         ax.plot(r * np.cos(theta), r * np.sin(theta), color="#888888", lw=0.6, ls="-", alpha=0.5, zorder=0.5)
         # Label where the ring leaves the view on the +y side, or on the x axis.
         a = np.deg2rad(20.0)
@@ -170,15 +186,6 @@ def _save_png(fig, out: Path) -> Path:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", facecolor="white")
     img = Image.open(io.BytesIO(buf.getvalue())).convert("RGB").quantize(colors=256, method=Image.Quantize.FASTOCTREE)
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            img.save(handle, format="PNG", optimize=True)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return out
+    png = io.BytesIO()
+    img.save(png, format="PNG", optimize=True)
+    return write_bytes_atomic(out, png.getvalue())

@@ -81,6 +81,7 @@ def test_bad_inputs_exit_2_with_one_line(tmp_path, capsys):
     assert "did you mean 'pointpillars'" in _one_line_error(capsys, ["build", str(bad)])
     assert "did you mean 'timepillars'" in _one_line_error(capsys, ["show", "timepilars"])
     assert "did you mean 'tiny'" in _one_line_error(capsys, ["show", "pointpillars", "--preset", "tin"])
+    assert "not allowed with" in _one_line_error(capsys, ["show", "pointpillars", "--preset", "tiny", "--schema"])
     assert "invalid choice" in _one_line_error(capsys, ["frobnicate"])
 
 
@@ -90,3 +91,20 @@ def test_real_console_script_exit_codes(tmp_path):
     assert ok.returncode == 0 and json.loads(ok.stdout)["type"] == "pointpillars"
     bad = subprocess.run([tp, "build", str(tmp_path / "nope.json")], capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "no such file" in bad.stderr
+
+
+def test_build_refuses_hostile_files_with_one_line(tmp_path, capsys):
+    folder = tmp_path / "cfg.json"
+    folder.mkdir()
+    assert "is a directory" in _one_line_error(capsys, ["build", str(folder)])
+    bad = tmp_path / "bad.json"
+    for text, words in [
+        ('{"type": "pointpillars", "n_points": NaN}', "model.n_points: Input should be a finite number"),
+        ('{"type": "pointpillars", "encoder": {"type": "dynamic_pillars", "cell_size": Infinity}}',
+         "model.encoder.cell_size: Input should be a finite number"),
+        ('{"type": "pointpillars", "n_points": true}', "model.n_points: expected a number, not a boolean"),
+        ('{"type": ["pointpillars"]}', "model.type: must be a string naming a model, got list"),
+        ("[]", "expected a mapping with a 'type' key"),
+    ]:
+        bad.write_text(text)
+        assert words in _one_line_error(capsys, ["build", str(bad)]), text

@@ -135,3 +135,31 @@ def test_real_processes(models):
                             timeout=120)
     assert broken.returncode == 2 and broken.stdout == ""
     assert broken.stderr.count("\n") == 1 and "Traceback" not in broken.stderr
+
+
+def test_unwritable_output_fails_before_linting_and_reports_get_normal_permissions(models, capsys):
+    folder = models["dir"] / "reports"
+    folder.mkdir()
+    for target, words in ((folder, "is a directory"), (models["dir"] / "no" / "r.json", "does not exist")):
+        assert main([models["bad"], "--format", "json", "--output", str(target)]) == 2
+        captured = capsys.readouterr()
+        assert captured.out == "" and captured.err.count("\n") == 1 and words in captured.err
+        assert not captured.err.startswith("FAIL")  # refused before the lint ran
+    old = os.umask(0o022)
+    try:
+        out = folder / "r.sarif"
+        assert main([models["bad"], "--format", "sarif", "--output", str(out)]) == 1
+    finally:
+        os.umask(old)
+    assert out.stat().st_mode & 0o777 == 0o644  # not mkstemp's 0o600
+
+
+def test_a_reader_that_stops_early_does_not_change_the_verdict(models):
+    """`tp-lint m.onnx | head`: the closed pipe is not a usage error; the exit code is still the verdict."""
+    script = str(Path(sys.executable).with_name("tp-lint"))
+    for model, verdict in ((models["bad"], 1), (models["good"], 0)):
+        proc = subprocess.Popen([script, model, "--format", "sarif"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        proc.stdout.close()  # before a byte is read: the write meets a broken pipe
+        err = proc.stderr.read().decode()
+        proc.stderr.close()
+        assert proc.wait(timeout=120) == verdict and err == "", (model, err)

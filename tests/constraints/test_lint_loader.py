@@ -260,3 +260,40 @@ def _fuzz_dir(factory):
     if "dir" not in _SEED_CACHE:
         _SEED_CACHE["dir"] = factory.mktemp("fuzz")  # type: ignore[assignment]
     return _SEED_CACHE["dir"]  # type: ignore[return-value]
+
+
+def _reaches(succ: dict[int, set[int]], start: int, goal: int) -> bool:
+    seen, stack = set(), list(succ[start])
+    while stack:
+        n = stack.pop()
+        if n == goal:
+            return True
+        if n not in seen:
+            seen.add(n)
+            stack.extend(succ[n])
+    return False
+
+
+@given(data=st.data())
+@settings(max_examples=300, deadline=None, derandomize=True, database=None)
+def test_topological_order_and_cycles_against_brute_force(data):
+    """Nodes on a cycle are exactly those that reach themselves; the order covers every other node
+    that a cycle does not feed, parents before children."""
+    from onnx import helper
+
+    from constraints.graph import GraphIndex
+
+    n = data.draw(st.integers(1, 14))
+    reads = [data.draw(st.lists(st.integers(0, n - 1), max_size=3)) for _ in range(n)]
+    nodes = [helper.make_node("Add" if len(r) > 1 else "Relu", [f"t{j}" for j in r] or ["x"], [f"t{i}"],
+                              name=f"n{i}") for i, r in enumerate(reads)]
+    graph = helper.make_graph(nodes, "g", [helper.make_tensor_value_info("x", 1, [1, 1, 2, 2])],
+                              [helper.make_tensor_value_info(f"t{n - 1}", 1, None)])
+    index = GraphIndex.build(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]))
+    succ = {i: {c for c in range(n) if i in reads[c]} for i in range(n)}
+    on_cycle = {i for i in range(n) if _reaches(succ, i, i)}
+    after_cycle = {i for i in range(n) if any(_reaches(succ, c, i) for c in on_cycle)} - on_cycle
+    assert set(index.cyclic) == on_cycle
+    assert set(index.order) == set(range(n)) - on_cycle - after_cycle
+    position = {v: k for k, v in enumerate(index.order)}
+    assert all(position[p] < position[c] for c in index.order for p in reads[c])

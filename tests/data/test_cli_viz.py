@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import subprocess
 import sys
 from pathlib import Path
@@ -62,6 +61,12 @@ def bad(tmp_path):
         (["viz", "--data", "synthetic", "--past", "-1", "--out", out], "--past"),
         (["viz", "--data", "synthetic", "--x-range", "5", "1", "--out", out], "MIN < MAX"),
         (["viz", "--data", "synthetic", "--sensor-height", "2", "--out", out], "--scans only"),
+        (["viz", "--data", "synthetic", "--x-range", "0", "inf", "--out", out], "finite MIN < MAX"),
+        (["viz", "--data", "synthetic", "--y-range", "nan", "1", "--out", out], "finite MIN < MAX"),
+        (["viz", "--data", "synthetic", "--min-score", "nan", "--out", out], "--min-score must be in [0, 1]"),
+        (["viz", "--data", "synthetic", "--min-score", "2", "--out", out], "--min-score must be in [0, 1]"),
+        (["viz", "--data", "synthetic", "--out", str(tmp_path)], "is a directory"),
+        (["viz", "--scans", REAL_DRIVE, "--sensor-height", "-1.9", "--out", out], "cannot be negative"),
     ]
 
 
@@ -92,4 +97,4 @@ def test_real_subprocess(tmp_path):
                           capture_output=True, text=True)
     assert done.returncode == 2 and "Traceback" not in done.stderr
     assert done.stderr.strip() == "tp viz: error: --index -99999 is out of range: the dataset has 1000 frames"
-    assert json.loads(json.dumps(done.stderr))  # plain text, one line
+    assert done.stderr.count("\n") == 1

@@ -151,3 +151,10 @@ def test_extrinsic_files(tmp_path):
     (tmp_path / "short.json").write_text("[[1, 0], [0, 1]]")
     with pytest.raises(ValueError, match="4x4"):
         load_extrinsic(tmp_path / "short.json")
+
+
+def test_sensor_height_must_be_a_finite_height_above_the_ground():
+    np.testing.assert_allclose(sensor_extrinsic(0.0), np.eye(4))
+    for bad, words in ((-1.8, "cannot be negative"), (float("nan"), "finite"), (float("inf"), "finite")):
+        with pytest.raises(ValueError, match=words):
+            sensor_extrinsic(bad)

@@ -7,7 +7,7 @@ import pytest
 from PIL import Image
 
 from tp_plugin.data import Boxes, Scan, pose_from_xy_yaw
-from tp_plugin.viz import CLASS_COLORS, bev_raster, box_corners, render_bev, render_frame
+from tp_plugin.viz import CLASS_COLORS, MAX_RINGS, bev_raster, box_corners, render_bev, render_frame, ring_radii
 
 
 def colour_pixels(img: np.ndarray, hex_colour: str, tol: int = 40) -> int:
@@ -76,3 +76,24 @@ def test_bad_requests(tmp_path):
     with pytest.raises(ValueError, match="bad view"):
         render_bev(tmp_path / "x.png", key, x_range=(5.0, 0.0))
     assert list(tmp_path.iterdir()) == []
+
+
+def test_range_rings_cross_the_view_and_stay_few():
+    np.testing.assert_array_equal(ring_radii((-10.0, 120.0), (-40.0, 40.0), 25.0), [25, 50, 75, 100, 125])
+    np.testing.assert_array_equal(ring_radii((-200.0, -100.0), (50.0, 60.0), 25.0), [125, 150, 175, 200])
+    for x_range, y_range in [((0.0, 1e7), (-40.0, 40.0)), ((0.0, 1.0), (-1000.0, 1000.0)), ((5e5, 5e5 + 3), (0, 1))]:
+        radii = ring_radii(x_range, y_range, 25.0)
+        corners = np.array([[x, y] for x in x_range for y in y_range])
+        far, near = np.hypot(*corners.T).max(), 0.0 if x_range[0] <= 0 <= x_range[1] else x_range[0]
+        assert 0 < len(radii) <= MAX_RINGS + 1 and radii.min() >= near - 1e-6 and radii.max() <= far + 1e-6
+    assert len(ring_radii((0.0, 1.0), (0.0, 1.0), 0.0)) == 0
+
+
+def test_huge_or_thin_views_render_at_bounded_size(tmp_path):
+    key = Scan(np.array([[10.0, 0.0, 1.0, 0.5], [5e5, 10.0, 1.0, 0.5]], np.float32), 0.0, np.eye(4))
+    for x_range, y_range in [((0.0, 1e6), (-40.0, 40.0)), ((0.0, 1.0), (-1000.0, 1000.0))]:
+        out = render_bev(tmp_path / "x.png", key, x_range=x_range, y_range=y_range)
+        width, height = Image.open(out).size
+        assert 500 < width < 3000 and 100 < height < 7000, (x_range, y_range, width, height)
+    with pytest.raises(ValueError, match="bad view"):
+        render_bev(tmp_path / "x.png", key, x_range=(0.0, float("inf")))

@@ -96,11 +96,16 @@ def test_input_errors(files: tuple[Path, Path], tmp_path: Path, capsys: pytest.C
     far.write_text('{"frame": "a", "class": "Vehicle", "x": 400, "y": 0, "z": 0, "length": 4, "width": 2, '
                    '"height": 1.5, "yaw": 0}\n')
     cases.append((["--gt", str(far), "--pred", str(empty)], "nothing to evaluate"))
+    (tmp_path / "folder.json").mkdir()
+    cases.append((["--gt", str(gt), "--pred", str(pred), "--json", str(tmp_path / "folder.json")],
+                  "is a directory"))
     for argv, message in cases:
         assert main(["eval", *argv]) == 2, argv
-        err = capsys.readouterr().err
+        captured = capsys.readouterr()
+        err = captured.err
         assert err.startswith("tp eval: error: ") and message in err, (argv, err)
-        assert "Traceback" not in err
+        assert "Traceback" not in err and err.count("\n") == 1
+        assert captured.out == "", argv  # refused before any table is printed
 
 
 def test_empty_predictions_score_zero(files: tuple[Path, Path], tmp_path: Path) -> None:

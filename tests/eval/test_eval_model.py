@@ -116,3 +116,31 @@ def test_model_mode_input_errors(checkpoint: Path, tmp_path: Path, capsys: pytes
     assert main(["eval", *base[:4], "--checkpoint", str(mf), "--data", "synthetic"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("tp eval: error: ") and "does not fit the model" in err and len(err.splitlines()) == 1
+
+
+def test_recurrent_timepillars_is_evaluated_on_its_keyframe() -> None:
+    """predict_frames runs each frame's past scans and keyframe from a reset and keeps the keyframe's
+    maps; the oracle streams the same scans one by one through TimePillars.step, carrying the state."""
+    import tp_plugin.data.synthetic  # noqa: F401
+
+    registries.load_builtins()
+    torch.manual_seed(1)
+    model = registries.MODELS.build(registries.MODELS.preset_config("timepillars", "tiny")).eval()
+    assert model.recurrent and model.num_scans > 1
+    cfg = registries.DATASETS.preset_config("synthetic", "fast")
+    cfg.update(split="val", num_frames=2, x_range=list(model.grid.x_range), y_range=list(model.grid.y_range))
+    frames = [registries.DATASETS.build(cfg)[i] for i in range(2)]
+    post = PostprocessConfig(score_threshold=0.0, max_candidates=200, top_k=30)
+    gt, pred = predict_frames(model, frames, post, batch_size=2)
+    seq = model.prepare(frames)
+    assert len(seq.points) == model.num_scans  # keyframe + its newest past scans
+    state = None
+    with torch.no_grad():
+        for t, (points, mask) in enumerate(zip(seq.points, seq.masks, strict=True)):
+            out, state = model.step(points, mask, seq.transforms[:, t] if t else None, state)
+    streamed = postprocess(out.cls_logits, out.box, model.head_grid, post)
+    for frame, boxes in zip(frames, streamed, strict=True):
+        np.testing.assert_array_equal(gt[frame.frame_id].center, frame.boxes.center)
+        np.testing.assert_allclose(pred[frame.frame_id].center, boxes.center, atol=1e-4)
+        np.testing.assert_allclose(pred[frame.frame_id].score, boxes.score, atol=1e-5)
+        assert len(boxes) == 30

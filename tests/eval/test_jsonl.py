@@ -73,6 +73,7 @@ def test_interleaved_frames_blank_lines_and_integers(tmp_path: Path) -> None:
         ("gt", {**GOOD, "width": 0}, r":3: 'width' must be > 0"),
         ("gt", {**GOOD, "frame": 7}, r":3: 'frame' must be a non-empty string"),
         ("gt", {**GOOD, "ignore": "yes"}, r":3: 'ignore' must be true or false"),
+        ("gt", json.dumps(GOOD)[:-1] + ', "x": 99}', r":3: key 'x' appears twice"),  # json keeps the last
     ],
 )
 def test_bad_lines_name_file_and_line(tmp_path: Path, kind: str, bad: object, message: str) -> None:

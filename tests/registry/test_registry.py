@@ -183,3 +183,61 @@ def test_entry_from_builder_needs_a_config_annotation():
 
     with pytest.raises(Exception, match="annotated with a ConfigModel"):
         Entry.from_builder("x", no_annotation)
+
+
+def test_type_that_is_not_a_string_and_a_typo_of_the_type_key(regs):
+    _, models = regs
+    with pytest.raises(ConfigError) as info:
+        models.build({"type": 3})
+    assert info.value.issues == [("model.type", "must be a string naming a model, got int")]
+    with pytest.raises(ConfigError) as info:
+        models.build({"typ": "det"})
+    assert info.value.issues == [("model", "missing the 'type' key naming a model (found 'typ': a typo of 'type'?)")]
+
+
+def test_non_finite_numbers_and_booleans_are_refused_with_their_path(regs):
+    _, models = regs
+    for value in (float("nan"), float("inf")):
+        with pytest.raises(ConfigError, match=r"model\.grid\.cell_size: Input should be a finite number"):
+            models.build({"type": "det", "grid": {"cell_size": value}})
+    with pytest.raises(ConfigError, match=r"model\.num_points: expected a number, not a boolean"):
+        models.build({"type": "det", "num_points": True})  # pydantic alone reads it as 1
+    with pytest.raises(ConfigError, match=r"model\.backbone\.layer_nums: expected a number, not a boolean"):
+        models.build({"type": "det", "backbone": {"type": "second", "layer_nums": [3, False]}})
+
+    class Flags(ConfigModel):
+        on: bool = False
+        maybe: int | bool = 0
+        gains: dict[str, float] = {}
+
+    assert Flags(on=True, maybe=True).maybe is True  # a field that takes booleans still does
+    with pytest.raises(ValueError, match="expected a number, not a boolean"):
+        Flags(gains={"x": True})
+
+
+def test_a_builder_refusing_its_config_is_a_config_error(regs):
+    backbones, _ = regs
+
+    class Picky(ConfigModel):
+        width: int = 4
+
+    @backbones.register("picky", config=Picky)
+    def build_picky(cfg: Picky) -> Thing:
+        if cfg.width % 2:
+            raise ValueError(f"width must be even, got {cfg.width}")
+        return Thing(width=cfg.width)
+
+    with pytest.raises(ConfigError) as info:
+        backbones.build({"type": "picky", "width": 3})
+    assert info.value.issues == [("backbone", "picky cannot be built: width must be even, got 3")]
+    assert isinstance(info.value.__cause__, ValueError)
+
+
+def test_unknown_names_read_as_sentences(regs):
+    _, models = regs
+    with pytest.raises(UnknownEntryError) as info:
+        models.build({"type": "zzz"})
+    assert str(info.value) == "model.type: unknown model type 'zzz'. Available: det"
+    with pytest.raises(UnknownEntryError) as info:
+        models.preset_config("det", "huge")
+    assert str(info.value) == "unknown det preset 'huge'. Available: tiny"

@@ -7,8 +7,6 @@ import json
 from pathlib import Path
 from typing import Any
 
-from tp_plugin import registries
-
 from .errors import CLIError
 
 
@@ -21,15 +19,21 @@ def register(sub: Any) -> None:
 def read_json(path: str) -> Any:
     """A JSON file's content, or a one-line CLIError naming the file and the problem."""
     file = Path(path)
-    if not file.is_file():
-        raise CLIError(f"{path}: no such file")
+    if file.is_dir():
+        raise CLIError(f"{path}: is a directory, not a JSON file")
     try:
-        return json.loads(file.read_text())
+        return json.loads(file.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise CLIError(f"{path}: no such file") from None
+    except OSError as exc:
+        raise CLIError(f"{path}: cannot read ({exc.strerror or exc})") from None
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise CLIError(f"{path}: not valid JSON ({exc})") from None
 
 
 def run(args: argparse.Namespace) -> int:
+    from tp_plugin import registries
+
     registries.load_builtins()
     cfg = read_json(args.config)
     model = registries.MODELS.build(cfg)

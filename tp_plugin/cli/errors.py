@@ -1,5 +1,10 @@
 """The one error type CLI commands raise for bad input: printed as one line, never a traceback."""
 
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
 
 class CLIError(Exception):
     """Bad input or a failed step: `tp <cmd>: error: <message>`, exit `code` (2 by default)."""
@@ -7,3 +12,16 @@ class CLIError(Exception):
     def __init__(self, message: str, code: int = 2) -> None:
         super().__init__(message)
         self.code = code
+
+
+def check_output(path: str | os.PathLike[str], flag: str) -> Path:
+    """`path` as a Path if a file can be written there: its folder exists and it is not a folder itself.
+
+    Commands call this before any work, so a bad output path fails at once, not after a long run.
+    """
+    out = Path(path)
+    if out.is_dir():
+        raise CLIError(f"{flag}: {out} is a directory; name a file")
+    if not out.parent.is_dir():
+        raise CLIError(f"{flag}: folder {out.parent} does not exist")
+    return out

@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from tp_plugin.cli.errors import CLIError
+from tp_plugin.cli.errors import CLIError, check_output
 
 FILE_ARGS = ("gt", "pred")
 MODEL_ARGS = ("model", "checkpoint", "data")
@@ -59,9 +59,8 @@ def run(args: argparse.Namespace) -> int:
     if not args.max_range > 0:
         raise CLIError(f"--max-range must be > 0, got {args.max_range:g}")
     for opt in ("json", "save_gt", "save_pred"):
-        target = getattr(args, opt, None)
-        if target is not None and not target.parent.is_dir():
-            raise CLIError(f"--{opt.replace('_', '-')}: folder {target.parent} does not exist")
+        if getattr(args, opt, None) is not None:
+            check_output(getattr(args, opt), f"--{opt.replace('_', '-')}")
     model_mode = any(getattr(args, a, None) is not None for a in MODEL_ARGS)
     gt, pred = _run_model(args) if model_mode else _read_files(args)
     unmatched = [f for f in pred if f not in gt]
@@ -130,7 +129,8 @@ def _run_model(args: argparse.Namespace) -> tuple[dict, dict]:
 
     model = _build_model(args)
     if not supports_inference(model):
-        raise CLIError(f"model {args.model!r} is not a single-pass pillar detector; tp eval cannot run it yet")
+        raise CLIError(f"model {args.model!r} has no prepare()/head_grid (not a pillar detector): "
+                       "tp eval cannot run it")
     try:
         load_checkpoint(model, args.checkpoint)
     except CheckpointError as exc:
@@ -184,7 +184,8 @@ def _first_error(exc: Exception) -> str:
         try:
             first = errors()[0]
             where = ".".join(str(p) for p in first.get("loc", ()))
-            return f"{where}: {first['msg']}" if where else str(first["msg"])
+            msg = str(first["msg"]).removeprefix("Value error, ")
+            return f"{where}: {msg}" if where else msg
         except (KeyError, IndexError, TypeError):  # fall back to the text
             pass
     return " ".join(str(exc).split())

@@ -6,8 +6,6 @@ import argparse
 import json
 from typing import Any
 
-from tp_plugin import registries
-
 
 def register(sub: Any) -> None:
     p = sub.add_parser("list", help="list registered models and components")
@@ -34,6 +32,8 @@ def _rows(reg: Any, pattern: str | None) -> list[dict[str, Any]]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from tp_plugin import registries
+
     registries.load_builtins()
     chosen = {"model": registries.MODELS}
     if args.all:

@@ -6,18 +6,19 @@ import argparse
 import json
 from typing import Any
 
-from tp_plugin import registries
-
 
 def register(sub: Any) -> None:
     p = sub.add_parser("show", help="print a model's config (defaults or a preset) or its JSON schema")
     p.add_argument("name", help="registered model name (see `tp list`)")
-    p.add_argument("--preset", default=None, help="a named preset, e.g. tiny or zod-120m")
-    p.add_argument("--schema", action="store_true", help="print the config's JSON schema instead")
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--preset", default=None, help="a named preset, e.g. tiny or zod-120m")
+    which.add_argument("--schema", action="store_true", help="print the config's JSON schema instead")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from tp_plugin import registries
+
     registries.load_builtins()
     reg = registries.MODELS
     if args.schema:

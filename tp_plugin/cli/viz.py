@@ -7,12 +7,17 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from collections import deque
-from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Literal
 
-from .errors import CLIError
+from .errors import CLIError, check_output
+
+if TYPE_CHECKING:
+    from tp_plugin.data.types import Boxes, Scan
+
+_Source = tuple["Scan", list["Scan"], "Boxes | None", str]
 
 
 def register(sub: Any) -> None:
@@ -41,16 +46,16 @@ def register(sub: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    out = Path(args.out)
+    out = check_output(args.out, "--out")
     if out.suffix.lower() != ".png":
         raise CLIError(f"--out must name a .png file, got {args.out!r}")
-    if not out.parent.is_dir():
-        raise CLIError(f"output folder {str(out.parent)!r} does not exist")
     if args.past is not None and args.past < 0:
         raise CLIError(f"--past must be >= 0, got {args.past}")
     for flag, pair in (("--x-range", args.x_range), ("--y-range", args.y_range)):
-        if not pair[0] < pair[1]:
-            raise CLIError(f"{flag} needs MIN < MAX, got {pair[0]:g} {pair[1]:g}")
+        if not (math.isfinite(pair[0]) and math.isfinite(pair[1]) and pair[0] < pair[1]):
+            raise CLIError(f"{flag} needs finite MIN < MAX, got {pair[0]:g} {pair[1]:g}")
+    if not 0.0 <= args.min_score <= 1.0:
+        raise CLIError(f"--min-score must be in [0, 1], got {args.min_score:g}")
     try:
         import matplotlib  # noqa: F401
     except ImportError:
@@ -78,7 +83,8 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _from_dataset(args: argparse.Namespace):
+def _from_dataset(args: argparse.Namespace) -> _Source:
+    """The keyframe, its past scans (newest first), its boxes and its id from a registered dataset."""
     from registry import ConfigError
     from tp_plugin import registries
 
@@ -106,7 +112,8 @@ def _from_dataset(args: argparse.Namespace):
     return frame.key, past, frame.boxes, frame.frame_id
 
 
-def _from_drive(args: argparse.Namespace):
+def _from_drive(args: argparse.Namespace) -> _Source:
+    """The chosen scan of a recorded drive and the scans before it (no boxes: a drive has none)."""
     from tp_plugin.data.drive import DriveError, RecordedDrive, load_extrinsic
 
     if args.split or args.seed is not None or args.preset:
@@ -133,7 +140,8 @@ def _from_drive(args: argparse.Namespace):
     return chosen.scan, past, None, chosen.frame_id
 
 
-def _boxes_for(path: str, kind: str, frame_id: str):
+def _boxes_for(path: str, kind: Literal["gt", "pred"], frame_id: str) -> Boxes:
+    """The boxes of one frame from a JSONL file (none, with a note, when the file lacks the frame)."""
     from tp_plugin.data.types import Boxes
     from tp_plugin.eval.jsonl import JsonlError, read_boxes_jsonl
 

@@ -81,6 +81,9 @@ def sensor_extrinsic(height: float) -> np.ndarray:
     """ego <- sensor for a sensor mounted `height` metres above the ego origin (on the ground)."""
     if not math.isfinite(height):
         raise ValueError(f"sensor height must be a finite number of metres, got {height!r}")
+    if height < 0:
+        raise ValueError(f"sensor height is the mount height above the ground and cannot be negative, "
+                         f"got {height:g} (a roof LiDAR sits at about 1.8 m)")
     e = np.eye(4)
     e[2, 3] = float(height)
     return e

@@ -1,7 +1,10 @@
 """Run a detector over annotated frames and collect ground truth and predictions for evaluate().
 
-Works with single-pass detectors that expose ``prepare(frames) -> (points, mask)``,
-``forward(points, mask) -> HeadOutput`` and ``head_grid`` (PointPillars, MF PointPillars).
+Works with detectors that expose ``prepare(frames)`` and ``head_grid``: single-pass ones whose
+``prepare`` gives ``(points, mask)`` and ``forward(points, mask) -> HeadOutput`` (PointPillars,
+MF PointPillars), and recurrent ones (``recurrent = True``, TimePillars) whose ``prepare`` gives
+``(points_seq, mask_seq, transforms)`` and ``forward`` one HeadOutput per scan, oldest first: each
+frame's past scans run from a reset and the keyframe's (last) head maps are decoded.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ class CheckpointError(ValueError):
 
 
 def supports_inference(model: Any) -> bool:
-    """Whether predict_frames can drive this model."""
+    """Whether predict_frames can drive this model (see the module docstring)."""
     return all(hasattr(model, name) for name in ("prepare", "head_grid")) and callable(model)
 
 
@@ -32,6 +35,8 @@ def load_checkpoint(model: torch.nn.Module, path: str | os.PathLike[str]) -> Non
     The load is strict: missing or unexpected parameters raise CheckpointError naming a few of them.
     """
     path = Path(path)
+    if path.is_dir():
+        raise CheckpointError(f"checkpoint {path} is a directory, not a file saved with torch.save")
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist")
     try:
@@ -69,7 +74,7 @@ def predict_frames(
     The model is switched to eval mode and moved to ``device``; NMS and decode run per frame.
     """
     if not supports_inference(model):
-        raise TypeError(f"{type(model).__name__} has no prepare()/head_grid: not a single-pass pillar detector")
+        raise TypeError(f"{type(model).__name__} has no prepare()/head_grid: not a pillar detector")
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     model.eval()
@@ -79,9 +84,7 @@ def predict_frames(
     batch: list[Frame] = []
 
     def flush() -> None:
-        points, mask = model.prepare(batch)
-        with torch.no_grad():
-            out = model(points.to(device), mask.to(device))
+        out = keyframe_heads(model, batch, device)
         for frame, boxes in zip(batch, postprocess(out.cls_logits, out.box, model.head_grid, config), strict=True):
             key = _frame_key(frame, gt)
             gt[key], pred[key] = frame.boxes, boxes
@@ -96,6 +99,18 @@ def predict_frames(
     if batch:
         flush()
     return gt, pred
+
+
+def keyframe_heads(model: Any, frames: list[Frame], device: str | torch.device = "cpu") -> Any:
+    """The HeadOutput of each frame's keyframe, batched (the model is used as it is: call eval() first)."""
+    prepared = model.prepare(frames)
+    with torch.no_grad():
+        if getattr(model, "recurrent", False):
+            points, masks, transforms = prepared
+            heads = model([p.to(device) for p in points], [m.to(device) for m in masks], transforms.to(device))
+            return heads[-1]
+        points, mask = prepared
+        return model(points.to(device), mask.to(device))
 
 
 def _frame_key(frame: Frame, seen: Mapping[str, Boxes]) -> str:

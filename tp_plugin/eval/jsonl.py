@@ -12,13 +12,13 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 
+from tp_plugin.atomic import write_text_atomic
 from tp_plugin.data.types import CLASS_NAMES, Boxes
 
 Kind = Literal["gt", "pred"]
@@ -57,16 +57,8 @@ def write_boxes_jsonl(path: str | os.PathLike[str], frames: Mapping[str, Boxes])
 
     Returns the number of lines written.
     """
-    path = Path(path)
     lines = [json.dumps(record) for frame, boxes in frames.items() for record in frame_records(str(frame), boxes)]
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent or ".")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as out:
-            out.write("".join(line + "\n" for line in lines))
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_text_atomic(path, "".join(line + "\n" for line in lines))
     return len(lines)
 
 
@@ -93,9 +85,11 @@ def frame_records(frame: str, boxes: Boxes) -> list[dict[str, Any]]:
 
 def _parse_line(line: str, kind: Kind, where: str) -> tuple[str, tuple[Any, ...]]:
     try:
-        obj = json.loads(line)
+        obj = json.loads(line, object_pairs_hook=_unique_keys)
     except json.JSONDecodeError as exc:
         raise JsonlError(f"{where}: not valid JSON ({exc.msg} at column {exc.colno})") from None
+    except _DuplicateKey as exc:
+        raise JsonlError(f"{where}: key {exc.args[0]!r} appears twice") from None
     if not isinstance(obj, dict):
         raise JsonlError(f"{where}: expected a JSON object, got {type(obj).__name__}")
     allowed = {"frame", "class", *NUMBER_KEYS, "score" if kind == "pred" else "ignore"}
@@ -129,6 +123,19 @@ def _parse_line(line: str, kind: Kind, where: str) -> tuple[str, tuple[Any, ...]
         if not isinstance(extra, bool):
             raise JsonlError(f"{where}: 'ignore' must be true or false, got {extra!r}")
     return frame, (CLASS_NAMES.index(name), *numbers, extra)
+
+
+class _DuplicateKey(Exception):
+    """A JSON object with a key twice (json.loads would keep the last one silently)."""
+
+
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in out:
+            raise _DuplicateKey(key)
+        out[key] = value
+    return out
 
 
 def _number(obj: dict[str, Any], key: str, where: str) -> float:

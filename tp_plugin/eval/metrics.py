@@ -15,7 +15,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
-from pydantic import Field, model_validator
+from pydantic import ConfigDict, Field, model_validator
 
 from registry import ConfigModel
 from tp_plugin.data.types import CLASS_NAMES, Boxes
@@ -27,6 +27,8 @@ TP_NAMES = {"ATE": "trans", "ASE": "scale", "AOE": "orient"}
 
 class EvalSettings(ConfigModel):
     """The protocol's parameters; the defaults are the ZOD devkit's (ZOD_DEFAULT_SETTINGS)."""
+
+    model_config = ConfigDict(allow_inf_nan=True)  # the last range bin is open: (100, inf)
 
     dist_ths: tuple[float, ...] = Field((0.5, 1.0, 2.0, 4.0), description="matching thresholds (m)")
     dist_th_tp: float = Field(2.0, description="threshold at which ATE / ASE / AOE are measured (m)")

@@ -17,10 +17,9 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
-from pathlib import Path
 from typing import Any
 
+from tp_plugin.atomic import write_text_atomic
 from tp_plugin.data.types import CLASS_NAMES
 from tp_plugin.eval.metrics import EvalResult
 
@@ -48,16 +47,7 @@ def result_to_json(result: EvalResult) -> dict[str, Any]:
 
 def write_json(path: str | os.PathLike[str], result: EvalResult) -> None:
     """Write the JSON contract atomically (temp file in the same folder, then rename)."""
-    path = Path(path)
-    text = json.dumps(result_to_json(result), indent=2) + "\n"
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as out:
-            out.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_text_atomic(path, json.dumps(result_to_json(result), indent=2) + "\n")
 
 
 def format_report(result: EvalResult) -> str:

@@ -159,10 +159,14 @@ def validate_entry_config(
             except RegistryError as exc:  # unknown component type: the message carries its path
                 issues.append(("", str(exc)))
                 values.pop(field)
+    nested_failed = bool(issues)
     try:
         instance = model.model_validate(values)
     except ValidationError as exc:
-        issues.extend(pydantic_issues(exc, model, path))
+        found = pydantic_issues(exc, model, path)
+        if nested_failed:  # cross-field checks would only see the defaults that replaced the bad part
+            found = [(p, m) for p, m in found if p != path]
+        issues.extend(found)
         instance = None
     if issues:
         raise ConfigError(issues)

@@ -69,7 +69,9 @@ def test_nested_typo_fails_with_path_and_suggestion(tmp_path, capsys):
     path = tmp_path / "typo.json"
     path.write_text(json.dumps(cfg))
     err = _one_line_error(capsys, ["build", str(path)])
-    assert "model.backbone.layer_num: unknown key 'layer_num' (did you mean 'layer_nums'?)" in err
+    # exactly one issue: the cross-field checks must not complain about defaults standing in for the typo
+    assert err == ("tp build: error: invalid config: "
+                   "model.backbone.layer_num: unknown key 'layer_num' (did you mean 'layer_nums'?)")
 
 
 def test_bad_inputs_exit_2_with_one_line(tmp_path, capsys):

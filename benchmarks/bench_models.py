@@ -30,13 +30,55 @@ import torch
 from tp_plugin.models.pillars import prepare_points
 from tp_plugin.registries import MODELS, load_builtins
 
-MODELS_TO_BENCH: tuple[str, ...] = ("pointpillars", "mf_pointpillars")
+MODELS_TO_BENCH: tuple[str, ...] = ("pointpillars", "mf_pointpillars", "timepillars")
 """Models timed by default (add yours here once registered)."""
 
 FORWARD_FNS: dict[str, Callable[[Any, torch.Tensor, torch.Tensor], Any]] = {}
 """name -> fn(model, points, mask) timing one frame; default is model(points, mask)."""
 
 SECTION = "## Models"
+
+# -- TimePillars (models B): one streaming frame = a step with a warm hidden state and a ZOD-like motion
+TIMEPILLARS_MOTION = (0.9996, -0.028, 0.028, 0.9996, -2.5, 0.05)  # ~25 m/s, 0.028 rad yaw per scan
+
+
+_TIMEPILLARS_INPUTS: dict[tuple[int, int], tuple[torch.Tensor, torch.Tensor]] = {}
+
+
+def _timepillars_inputs(model: Any, batch: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
+    """A warm hidden state (random, tanh-bounded like the GRU's) and TIMEPILLARS_MOTION; made once, not timed."""
+    key = (id(model), batch)
+    if key not in _TIMEPILLARS_INPUTS:
+        gen = torch.Generator().manual_seed(0)
+        h = torch.tanh(torch.randn(*model.zero_state(batch).shape, generator=gen))
+        _TIMEPILLARS_INPUTS[key] = (h, torch.tensor([TIMEPILLARS_MOTION] * batch))
+    return _TIMEPILLARS_INPUTS[key]
+
+
+def _timepillars_frame(model: Any, points: torch.Tensor, mask: torch.Tensor) -> Any:
+    h, t6 = _timepillars_inputs(model, points.shape[0])
+    return model.step(points, mask, t6, h)
+
+
+def _timepillars_dense(model: Any, bev: torch.Tensor) -> Any:
+    h, t6 = _timepillars_inputs(model, bev.shape[0])
+    return model.dense(bev, h, model.make_ego_map(t6, bev.shape[0]))
+
+
+def _dense_gmacs(model: Any, name: str, bev: torch.Tensor) -> float:
+    """Multiply-accumulates (1e9) of one dense pass, in its exported (DLA) form."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from tp_plugin.models.shift_warp import export_form
+
+    with export_form(), FlopCounterMode(display=False) as counter:
+        DENSE_FNS[name](model, bev) if name in DENSE_FNS else model.dense(bev)
+    return counter.get_total_flops() / 2e9
+
+
+FORWARD_FNS["timepillars"] = _timepillars_frame
+DENSE_FNS: dict[str, Callable[[Any, torch.Tensor], Any]] = {"timepillars": _timepillars_dense}
+"""name -> fn(model, bev) timing the dense part of a model whose dense takes more than the BEV."""
 
 
 def synthetic_cloud(n: int, point_dims: int, seed: int = 0) -> np.ndarray:
@@ -79,9 +121,11 @@ def bench_model(name: str, preset: str, repeats: int) -> dict[str, Any]:
             "prepare_s": median_time(
                 lambda: prepare_points(raw, model.grid, model.n_points, model.point_dims), repeats),
             "encoder_s": median_time(lambda: model.encoder(points, mask), repeats),
-            "dense_s": median_time(lambda: model.dense(bev), repeats) if hasattr(model, "dense") and
+            "dense_s": median_time(lambda: DENSE_FNS[name](model, bev), repeats) if name in DENSE_FNS else
+            median_time(lambda: model.dense(bev), repeats) if hasattr(model, "dense") and
             name not in FORWARD_FNS else float("nan"),
             "forward_s": median_time(lambda: forward(model, points, mask), repeats),
+            "dense_gmac": _dense_gmacs(model, name, bev) if hasattr(model, "dense") else float("nan"),
         }
     return row
 
@@ -108,6 +152,16 @@ def markdown(rows: list[dict[str, Any]], args: argparse.Namespace) -> str:
             f"| {r['model']} | {r['params']:,} | {r['valid']:,} | {1e3 * r['prepare_s']:.0f} | "
             f"{1e3 * r['encoder_s']:.0f} | {dense} | {1e3 * r['forward_s']:.0f} | {1 / r['forward_s']:.2f} |"
         )
+    by_name = {r["model"]: r for r in rows}
+    if "timepillars" in by_name and "pointpillars" in by_name:  # issue 4: per-frame cost budget 1.5x
+        tp, pp = by_name["timepillars"], by_name["pointpillars"]
+        lines += ["", f"TimePillars / PointPillars per-frame cost: forward {tp['forward_s'] / pp['forward_s']:.2f}x, "
+                  f"dense {tp['dense_s'] / pp['dense_s']:.2f}x, dense MACs {tp['dense_gmac']:.1f} vs "
+                  f"{pp['dense_gmac']:.1f} GMAC = {tp['dense_gmac'] / pp['dense_gmac']:.2f}x in the exported form "
+                  "(budget 1.5x; the paper's A100 TensorRT figures give "
+                  "2.17x). TimePillars' frame = `model.step` with a warm hidden state and a 25 m/s, 0.028 rad/scan "
+                  "motion: the encoder, then dense = backbone, 1x1 projection to the memory width, `conv` motion "
+                  "compensation of the state, ConvGRU, head on the new state."]
     return "\n".join(lines) + "\n"
 
 

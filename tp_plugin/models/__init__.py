@@ -5,7 +5,7 @@ ENCODERS dynamic_pillars, BACKBONES pointpillars_backbone, HEADS anchor_free_hea
 MODELS in tp_plugin.models.detectors.
 """
 
-from . import backbone, detectors, encoder, head  # noqa: F401  (registration side effects)
+from . import backbone, detectors, encoder, head, memory, motion  # noqa: F401  (registration side effects)
 from .head import HeadOutput
 
 __all__ = ["HeadOutput"]

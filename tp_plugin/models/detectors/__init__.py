@@ -3,6 +3,7 @@
 from .common import DenseDetector, PillarDetector, PillarDetectorConfig
 from .mf_pointpillars import MFPointPillars, MFPointPillarsConfig
 from .pointpillars import PointPillars, PointPillarsConfig
+from .timepillars import TimePillars, TimePillarsConfig, TimePillarsDense
 
 __all__ = [
     "DenseDetector",
@@ -12,4 +13,7 @@ __all__ = [
     "PillarDetectorConfig",
     "PointPillars",
     "PointPillarsConfig",
+    "TimePillars",
+    "TimePillarsConfig",
+    "TimePillarsDense",
 ]

@@ -1,0 +1,353 @@
+"""`timepillars`: the recurrent detector (the paper's section 3): pillars -> backbone -> ConvGRU memory
+with an ego-motion-compensated state -> anchor-free head.
+
+The split for export:
+- ``model.encoder``: points (B, N_t, 4) + mask (B, N_t) -> BEV pseudo-image (B, C, L, W) (GPU/CPU);
+- ``model.dense`` (TimePillarsDense): ``(bev, h_prev, ego_map) -> DenseOutput(head, hidden)``: the
+  backbone, the motion compensation of h_prev, the ConvGRU and the head; DLA ops only with the
+  `conv` motion. ``ego_map = make_ego_map(transform6, model.memory_grid)`` is computed outside.
+
+State and reset. The state is the hidden map h (B, hidden, H_m, W_m) on `model.memory_grid` (the
+head grid after the backbone; the pillar grid before it). ``None`` means reset and is computed as an
+all-zero h_prev through the same graph, so an exported runtime resets by feeding zeros (the
+transform is irrelevant then: every motion variant maps zeros to zeros).
+
+`preprocessing` motion carries no feature state: it re-runs the network over a window of the last
+`num_scans` clouds, all moved into the current frame (x, y by the 2-D transforms; z unchanged),
+from a zero state every frame (the paper's "ideal" reference, num_scans passes per frame). Its
+streaming state is a `PointWindow` of the past clouds already expressed in the latest frame.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Literal, NamedTuple
+
+import numpy as np
+import torch
+from torch import nn
+
+from tp_plugin.data.transforms import reduce_to_2d, relative_transform, transform_points
+from tp_plugin.data.types import BevGrid, Frame
+from tp_plugin.registries import BACKBONES, ENCODERS, HEADS, MEMORY, MODELS, MOTION
+
+from ..aux import AuxOccupancyHead, aux_occupancy_loss, previous_occupancy_target
+from ..backbone import PointPillarsBackbone
+from ..encoder import PillarFeatureEncoder
+from ..head import AnchorFreeHead, HeadOutput
+from ..inputs import scan_points
+from ..memory import ConvGRU
+from ..motion import ConvMotion, check_transform6, identity_transform6, make_ego_map
+from ..pillars import collate, prepare_points
+from .common import check_encoder_backbone
+from .timepillars_config import PRESETS, TimePillarsConfig, variant_config
+
+Placement = Literal["after_backbone", "before_backbone"]
+__all__ = ["DenseOutput", "PointWindow", "SequenceBatch", "TimePillars", "TimePillarsConfig", "TimePillarsDense",
+           "TrainOutput", "variant_config"]
+
+
+class DenseOutput(NamedTuple):
+    """What the dense graph returns: the head maps and the new hidden state."""
+
+    head: HeadOutput
+    hidden: torch.Tensor
+
+
+class TrainOutput(NamedTuple):
+    """A sequence's head maps, plus the auxiliary logits and targets (steps 1.., `conv` motion only)."""
+
+    heads: tuple[HeadOutput, ...]
+    aux_logits: tuple[torch.Tensor, ...]
+    aux_targets: tuple[torch.Tensor, ...]
+
+
+class SequenceBatch(NamedTuple):
+    """Model inputs for a batch of sequences, oldest scan first: S tensors (B, N_t, 4), (B, N_t), (B, S, 6)."""
+
+    points: tuple[torch.Tensor, ...]
+    masks: tuple[torch.Tensor, ...]
+    transforms: torch.Tensor
+
+
+class PointWindow(NamedTuple):
+    """The `preprocessing` state: the past clouds (oldest first), expressed in the latest frame."""
+
+    points: tuple[torch.Tensor, ...]
+    masks: tuple[torch.Tensor, ...]
+
+
+def projection(in_channels: int, out_channels: int) -> nn.Module:
+    """1x1 Conv + BN + ReLU to the memory's input width, or the identity when the widths agree."""
+    if in_channels == out_channels:
+        return nn.Identity()
+    return nn.Sequential(nn.Conv2d(in_channels, out_channels, 1, bias=False),
+                         nn.BatchNorm2d(out_channels, eps=1e-3, momentum=0.01), nn.ReLU(inplace=True))
+
+
+class TimePillarsDense(nn.Module):
+    """(bev, h_prev, ego_map) -> DenseOutput(head, hidden): features, compensate + GRU, decode."""
+
+    def __init__(self, backbone: PointPillarsBackbone, head: AnchorFreeHead, memory: ConvGRU, motion: nn.Module,
+                 placement: Placement = "after_backbone", bev_channels: int = 64) -> None:
+        super().__init__()
+        if placement not in ("after_backbone", "before_backbone"):
+            raise ValueError(f"placement must be 'after_backbone' or 'before_backbone', got {placement!r}")
+        if motion.channels != memory.hidden_channels:
+            raise ValueError(f"motion.channels ({motion.channels}) must equal the memory's hidden channels "
+                             f"({memory.hidden_channels})")
+        after = placement == "after_backbone"
+        source = backbone.out_channels if after else bev_channels
+        decoded = memory.hidden_channels if after else backbone.out_channels
+        if not after and backbone.in_channels != memory.hidden_channels:
+            raise ValueError(f"before_backbone: backbone.in_channels ({backbone.in_channels}) must equal the "
+                             f"memory's hidden channels ({memory.hidden_channels})")
+        if head.in_channels != decoded:
+            raise ValueError(f"head.in_channels ({head.in_channels}) must be {decoded} for {placement}")
+        self.placement = placement
+        self.backbone, self.head, self.memory, self.motion = backbone, head, memory, motion
+        self.project = projection(source, memory.input_channels)
+
+    def features(self, bev: torch.Tensor) -> torch.Tensor:
+        """The memory's input x(t): the projected backbone output, or the projected pseudo-image."""
+        return self.project(self.backbone(bev) if self.placement == "after_backbone" else bev)
+
+    def recur(self, x: torch.Tensor, h_prev: torch.Tensor | None, ego_map: torch.Tensor) -> tuple[torch.Tensor,
+                                                                                                  torch.Tensor]:
+        """(new hidden state, compensated previous state); h_prev None is an all-zero state."""
+        if h_prev is None:
+            h_prev = self.memory.zero_state(x)
+        compensated = self.motion(h_prev, ego_map)
+        return self.memory(x, compensated), compensated
+
+    def decode(self, hidden: torch.Tensor) -> HeadOutput:
+        return self.head(hidden if self.placement == "after_backbone" else self.backbone(hidden))
+
+    def forward(self, bev: torch.Tensor, h_prev: torch.Tensor | None, ego_map: torch.Tensor) -> DenseOutput:
+        hidden, _ = self.recur(self.features(bev), h_prev, ego_map)
+        return DenseOutput(self.decode(hidden), hidden)
+
+
+class TimePillars(nn.Module):
+    """Recurrent pillar detector. Streaming: `step`; whole sequences: `forward` / `forward_train`."""
+
+    recurrent = True
+
+    def __init__(self, encoder: PillarFeatureEncoder, dense: TimePillarsDense, n_points: int = 200_000,
+                 num_scans: int = 3, aux_head: AuxOccupancyHead | None = None) -> None:
+        super().__init__()
+        if encoder.point_dims != 4:
+            raise ValueError(f"timepillars takes 4 point columns (x, y, z, intensity), "
+                             f"the encoder expects {encoder.point_dims}")
+        if dense.placement == "after_backbone":
+            check_encoder_backbone(encoder, dense.backbone)
+        if n_points < 1 or num_scans < 1:
+            raise ValueError(f"n_points and num_scans must be >= 1, got {n_points} and {num_scans}")
+        self.encoder, self.dense, self.aux_head = encoder, dense, aux_head
+        self.n_points, self.num_scans = n_points, num_scans
+        self.point_dims = 4
+
+    # -- geometry --------------------------------------------------------------------------------
+    @property
+    def grid(self) -> BevGrid:
+        """The pillar grid."""
+        return self.encoder.grid
+
+    @property
+    def head_grid(self) -> BevGrid:
+        """The grid of the head maps (for decode)."""
+        return self.grid.downsampled(self.dense.backbone.stride)
+
+    @property
+    def memory_grid(self) -> BevGrid:
+        """The grid of the hidden state and of the ego map."""
+        return self.head_grid if self.dense.placement == "after_backbone" else self.grid
+
+    @property
+    def preprocessing(self) -> bool:
+        """True for the `preprocessing` motion: the state is a window of clouds, not a feature map."""
+        return bool(getattr(self.dense.motion, "needs_point_window", False))
+
+    def make_ego_map(self, transform6: torch.Tensor | np.ndarray | None, batch: int) -> torch.Tensor:
+        """The dense graph's ego-map input for (B, 6) transforms (None: identity)."""
+        t = identity_transform6(batch) if transform6 is None else check_transform6(transform6, batch)
+        return make_ego_map(t, self.memory_grid)
+
+    def zero_state(self, batch: int) -> torch.Tensor:
+        """The all-zero hidden state a reset feeds to an exported dense graph."""
+        g = self.memory_grid
+        return torch.zeros(batch, self.dense.memory.hidden_channels, g.nx, g.ny)
+
+    # -- streaming ---------------------------------------------------------------------------------
+    def step(self, points: torch.Tensor, mask: torch.Tensor, transform6: torch.Tensor | np.ndarray | None = None,
+             state: torch.Tensor | PointWindow | None = None) -> tuple[HeadOutput, torch.Tensor | PointWindow]:
+        """One scan: (head maps, new state). transform6 (B, 6) is T(previous scan -> this scan), ignored
+        on a reset (state None)."""
+        if self.preprocessing:
+            return self._step_window(points, mask, transform6, state)
+        if state is not None and not isinstance(state, torch.Tensor):
+            raise ValueError(f"state must be None or the hidden map tensor, got {type(state).__name__}")
+        ego = self.make_ego_map(None if state is None else transform6, points.shape[0])
+        out = self.dense(self.encoder(points, mask), state, ego.to(points.device))
+        return out.head, out.hidden
+
+    def _step_window(self, points: torch.Tensor, mask: torch.Tensor, transform6: torch.Tensor | np.ndarray | None,
+                     state: torch.Tensor | PointWindow | None) -> tuple[HeadOutput, PointWindow]:
+        if state is not None and not isinstance(state, PointWindow):
+            raise ValueError(f"preprocessing state must be None or a PointWindow, got {type(state).__name__}")
+        past_p: list[torch.Tensor] = []
+        past_m: list[torch.Tensor] = []
+        if state is not None:
+            t = check_transform6(transform6, points.shape[0]) if transform6 is not None else None
+            past_p = [move_points(p, t) for p in state.points]
+            past_m = list(state.masks)
+        window_p = [*past_p, points][-self.num_scans :]
+        window_m = [*past_m, mask][-self.num_scans :]
+        heads = self._run(window_p, window_m, None, with_compensated=False)[0]
+        keep = self.num_scans - 1
+        new_state = PointWindow(tuple(window_p[-keep:]) if keep else (), tuple(window_m[-keep:]) if keep else ())
+        return heads[-1], new_state
+
+    # -- whole sequences -----------------------------------------------------------------------------
+    def forward(self, points_seq: Sequence[torch.Tensor] | torch.Tensor,
+                mask_seq: Sequence[torch.Tensor] | torch.Tensor,
+                transforms: torch.Tensor | Sequence[torch.Tensor] | None = None) -> tuple[HeadOutput, ...]:
+        """Head maps for every scan of a sequence (oldest first), starting from a reset.
+
+        points_seq: S tensors (B, N_t, 4) (or one (S, B, N_t, 4)); transforms (B, S, 6) or S tensors
+        (B, 6), entry t = T(scan t-1 -> scan t), entry 0 unused; None: no motion.
+        """
+        return self.forward_train(points_seq, mask_seq, transforms, with_aux=False).heads
+
+    forward_sequence = forward
+
+    def forward_train(self, points_seq: Sequence[torch.Tensor] | torch.Tensor,
+                      mask_seq: Sequence[torch.Tensor] | torch.Tensor,
+                      transforms: torch.Tensor | Sequence[torch.Tensor] | None = None,
+                      with_aux: bool = True) -> TrainOutput:
+        """`forward` plus the auxiliary occupancy logits and targets of steps 1.. (conv motion only)."""
+        points, masks = list(points_seq), list(mask_seq)
+        if not points or len(points) != len(masks):
+            raise ValueError(f"need S >= 1 point tensors and as many masks, got {len(points)} and {len(masks)}")
+        b = points[0].shape[0]
+        steps = self._transforms(transforms, len(points), b)
+        if self.preprocessing:
+            if len(points) <= self.num_scans and all(t is None or torch.equal(t, identity_transform6(b))
+                                                     for t in steps[1:]):
+                # all in one frame (e.g. from `prepare`): every window is a prefix of this one run
+                return TrainOutput(tuple(self._run(points, masks, None, with_compensated=False)[0]), (), ())
+            heads, state = [], None
+            for t in range(len(points)):
+                head, state = self._step_window(points[t], masks[t], steps[t], state)
+                heads.append(head)
+            return TrainOutput(tuple(heads), (), ())
+        heads, compensated = self._run(points, masks, steps, with_compensated=with_aux and self.aux_head is not None)
+        if not compensated:
+            return TrainOutput(tuple(heads), (), ())
+        logits = tuple(self.aux_head(c) for c in compensated)
+        targets = tuple(previous_occupancy_target(points[t - 1], masks[t - 1],
+                                                  identity_transform6(b) if steps[t] is None else steps[t],
+                                                  self.grid, self.memory_grid) for t in range(1, len(points)))
+        return TrainOutput(tuple(heads), logits, targets)
+
+    def aux_loss(self, output: TrainOutput) -> torch.Tensor:
+        """The auxiliary loss of a `forward_train` output (0 when there is none)."""
+        if not output.aux_logits:
+            return torch.zeros((), device=output.heads[0].cls_logits.device)
+        return aux_occupancy_loss(output.aux_logits, output.aux_targets)
+
+    def _transforms(self, transforms: torch.Tensor | Sequence[torch.Tensor] | None, steps: int,
+                    batch: int) -> list[torch.Tensor | None]:
+        if transforms is None:
+            return [None] * steps
+        if isinstance(transforms, (torch.Tensor, np.ndarray)):
+            t = torch.as_tensor(transforms)
+            if t.dim() != 3 or tuple(t.shape) != (batch, steps, 6):
+                raise ValueError(f"transforms must have shape (B, S, 6) = ({batch}, {steps}, 6), got {tuple(t.shape)}")
+            return [check_transform6(t[:, i], batch) for i in range(steps)]
+        items = list(transforms)
+        if len(items) != steps:
+            raise ValueError(f"need one (B, 6) transform per scan ({steps}), got {len(items)}")
+        return [None if i is None else check_transform6(i, batch) for i in items]
+
+    def _run(self, points: list[torch.Tensor], masks: list[torch.Tensor], steps: list[torch.Tensor | None] | None,
+             with_compensated: bool) -> tuple[list[HeadOutput], list[torch.Tensor]]:
+        """Encoder and pre-memory features batched over all scans, then the recurrence, then decode."""
+        s, b = len(points), points[0].shape[0]
+        dense = self.dense
+        bev = self.encoder(torch.cat(points), torch.cat(masks))
+        xs = dense.features(bev).split(b)
+        hidden, hiddens, compensated = None, [], []
+        for t in range(s):
+            ego = self.make_ego_map(None if t == 0 or steps is None else steps[t], b).to(bev.device)
+            hidden, comp = dense.recur(xs[t], hidden, ego)
+            hiddens.append(hidden)
+            if t > 0 and with_compensated:
+                compensated.append(comp)
+        decoded = dense.decode(torch.cat(hiddens))
+        heads = [HeadOutput(c, x) for c, x in zip(decoded.cls_logits.split(b), decoded.box.split(b), strict=True)]
+        return heads, compensated
+
+    # -- host-side preparation -------------------------------------------------------------------------
+    def prepare(self, frames: Sequence[Frame], training: bool = False, rng: np.random.Generator | None = None,
+                num_scans: int | None = None) -> SequenceBatch:
+        """Frames -> SequenceBatch: the key scan and its newest past scans, oldest first.
+
+        S = 1 + min(num_scans - 1, fewest past scans in the batch). conv/interpolation: each scan in
+        its own ego frame and T(t-1 -> t) from the poses. preprocessing: every scan moved into the
+        key frame first (full 3-D transform), and identity transforms.
+        """
+        if not frames:
+            raise ValueError("prepare needs at least one frame")
+        want = self.num_scans if num_scans is None else num_scans
+        if want < 1:
+            raise ValueError(f"num_scans must be >= 1, got {want}")
+        s = 1 + min(want - 1, *(len(f.past) for f in frames))
+        seqs = [[*reversed(f.past[: s - 1]), f.key] for f in frames]
+        points, masks = [], []
+        for t in range(s):
+            clouds = []
+            for f, scans in zip(frames, seqs, strict=True):
+                cloud = scan_points(scans[t])
+                if self.preprocessing and t < s - 1:
+                    cloud = transform_points(cloud, relative_transform(f.key.pose, scans[t].pose))
+                clouds.append(prepare_points(cloud, self.grid, self.n_points, 4, training, rng))
+            p, m = collate(clouds)
+            points.append(p)
+            masks.append(m)
+        transforms = np.tile(np.array([1, 0, 0, 1, 0, 0], np.float32), (len(frames), s, 1))
+        if not self.preprocessing:
+            for i, scans in enumerate(seqs):
+                for t in range(1, s):
+                    transforms[i, t] = reduce_to_2d(relative_transform(scans[t].pose, scans[t - 1].pose))
+        return SequenceBatch(tuple(points), tuple(masks), torch.from_numpy(transforms))
+
+
+def move_points(points: torch.Tensor, transform6: torch.Tensor | None) -> torch.Tensor:
+    """(B, N, D) points moved by (B, 6) 2-D transforms (x, y rotated and translated; other columns kept)."""
+    if transform6 is None:
+        return points
+    t = transform6.to(points.dtype)
+    x, y = points[..., 0], points[..., 1]
+    xn = t[:, 0:1] * x + t[:, 1:2] * y + t[:, 4:5]
+    yn = t[:, 2:3] * x + t[:, 3:4] * y + t[:, 5:6]
+    return torch.cat([xn.unsqueeze(-1), yn.unsqueeze(-1), points[..., 2:]], dim=-1)
+
+
+# ---------------------------------------------------------------------------------------------
+# registration (the config and presets: timepillars_config.py)
+# ---------------------------------------------------------------------------------------------
+@MODELS.register(
+    "timepillars", config=TimePillarsConfig, presets=PRESETS,
+    summary="TimePillars: pillars, backbone, ConvGRU memory with an ego-motion-compensated state, anchor-free head")
+def build_timepillars(cfg: TimePillarsConfig) -> TimePillars:
+    encoder = ENCODERS.build(cfg.encoder)
+    backbone = BACKBONES.build(cfg.backbone)
+    head = HEADS.build(cfg.head)
+    memory = MEMORY.build(cfg.memory)
+    motion = MOTION.build(cfg.motion)
+    dense = TimePillarsDense(backbone, head, memory, motion, cfg.memory_placement, encoder.out_channels)
+    aux = None
+    if isinstance(motion, ConvMotion) and cfg.motion.aux_head:
+        aux = AuxOccupancyHead(memory.hidden_channels, cfg.motion.aux_channels)
+    return TimePillars(encoder, dense, n_points=cfg.n_points, num_scans=cfg.num_scans, aux_head=aux)

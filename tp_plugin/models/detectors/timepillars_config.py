@@ -1,0 +1,123 @@
+"""The `timepillars` config: widths and geometry checked together, the two presets, other variants."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field, model_validator
+
+from registry import Component
+from tp_plugin.data.types import BevGrid
+from tp_plugin.registries import HEADS, MEMORY, MODELS, MOTION
+
+from ..backbone import output_stride
+from ..motion import required_shift_cells
+from ..shift_warp import dla_chunk_channels
+from .common import TINY_GRID, ZOD_120M_GRID, PillarDetectorConfig, channel_preset
+
+
+class TimePillarsConfig(PillarDetectorConfig):
+    """TimePillars: the pillar detector config plus memory, motion and memory placement.
+
+    Widths are explicit and checked: memory.hidden_channels == motion.channels; after_backbone:
+    head.in_channels == memory.hidden_channels (the memory input is the backbone output projected
+    to memory.input_channels by a 1x1 conv); before_backbone: memory.hidden_channels ==
+    backbone.in_channels and head.in_channels == backbone.out_channels. Motion geometry must match
+    the memory grid (interpolation: its grid; conv: its reach covers the ZOD-like motion range).
+    """
+
+    num_scans: int = Field(3, ge=1, le=20, description="scans per training/eval sample; the preprocessing window")
+    memory_placement: Literal["after_backbone", "before_backbone"] = "after_backbone"
+    memory: Component[MEMORY] = {"type": "convgru"}
+    motion: Component[MOTION] = {"type": "conv"}
+    head: Component[HEADS] = {"type": "anchor_free_head", "in_channels": 64}
+
+    @model_validator(mode="after")
+    def _check_memory(self) -> TimePillarsConfig:
+        if self.encoder.point_dims != 4:
+            raise ValueError(f"encoder.point_dims must be 4 for timepillars, got {self.encoder.point_dims}")
+        hidden = self.memory.hidden_channels
+        if self.motion.channels != hidden:
+            raise ValueError(f"motion.channels ({self.motion.channels}) must equal memory.hidden_channels ({hidden})")
+        if self.memory_placement == "after_backbone":
+            if self.head.in_channels != hidden:
+                raise ValueError(f"head.in_channels ({self.head.in_channels}) must equal memory.hidden_channels "
+                                 f"({hidden}) with the memory after the backbone")
+        else:
+            if self.backbone.in_channels != hidden:
+                raise ValueError(f"before_backbone: memory.hidden_channels ({hidden}) must equal "
+                                 f"backbone.in_channels ({self.backbone.in_channels})")
+            if self.head.in_channels != self.backbone.out_channels:
+                raise ValueError(f"head.in_channels ({self.head.in_channels}) must equal the backbone's output "
+                                 f"channels ({self.backbone.out_channels}) with the memory before the backbone")
+        grid = self.memory_grid
+        motion_type = self.motion.type_name
+        if motion_type == "interpolation":
+            g = self.motion.grid
+            if (g.x_range, g.y_range) != (grid.x_range, grid.y_range) or abs(g.cell_size - grid.cell_size) > 1e-9:
+                raise ValueError(f"motion (interpolation) grid must be the memory grid: x_range {grid.x_range}, "
+                                 f"y_range {grid.y_range}, cell_size {grid.cell_size}")
+        if motion_type == "conv":
+            need = required_shift_cells(grid)
+            if self.motion.max_shift_cells < need:
+                raise ValueError(f"motion.max_shift_cells ({self.motion.max_shift_cells}) must be >= {need} to "
+                                 f"cover the ZOD-like motion on the {grid.cell_size} m memory grid")
+            init = self.motion.init_cell_size
+            if init is not None and abs(init - grid.cell_size) > 1e-9:
+                raise ValueError(f"motion.init_cell_size ({init}) must be the memory grid's cell size "
+                                 f"({grid.cell_size})")
+        return self
+
+    @property
+    def memory_grid(self) -> BevGrid:
+        grid = self.encoder.grid
+        return grid.downsampled(self.backbone.stride) if self.memory_placement == "after_backbone" else grid
+
+
+def timepillars_overrides(channels: int, grid: dict, n_points: int, hidden: int | None = None) -> dict:
+    """Preset overrides for C channels: backbone widths for C, memory and head on `hidden` (default C)."""
+    h = channels if hidden is None else hidden
+    return {
+        "n_points": n_points,
+        **channel_preset(channels, encoder=dict(grid), head={"in_channels": h}),
+        "memory": {"type": "convgru", "input_channels": h, "hidden_channels": h, "kernel_size": 3},
+        # start the learned warp from the exact geometry of the 0.4 m memory grid (docs/models_timepillars.md)
+        "motion": {"type": "conv", "channels": h, "max_shift_cells": 11, "init_cell_size": 2 * grid["cell_size"]},
+    }
+
+
+PRESETS = {
+    "zod-120m": timepillars_overrides(64, ZOD_120M_GRID, 200_000),
+    "tiny": timepillars_overrides(16, TINY_GRID, 16_384),
+}
+
+
+def variant_config(preset: str, motion: str = "conv", placement: str = "after_backbone") -> dict:
+    """A full timepillars config for a preset with another motion variant and/or memory placement."""
+    if placement not in ("after_backbone", "before_backbone"):
+        raise ValueError(f"placement must be 'after_backbone' or 'before_backbone', got {placement!r}")
+    cfg = MODELS.preset_config("timepillars", preset)
+    cfg["memory_placement"] = placement
+    enc, bb = cfg["encoder"], cfg["backbone"]
+    pillar = BevGrid(tuple(enc["x_range"]), tuple(enc["y_range"]), tuple(enc["z_range"]), enc["cell_size"])
+    stride = output_stride(bb["layer_strides"], bb["upsample_strides"])
+    mem = pillar.downsampled(stride) if placement == "after_backbone" else pillar
+    c = cfg["encoder"]["out_channels"]
+    hidden = cfg["memory"]["hidden_channels"] if placement == "after_backbone" else c
+    cfg["memory"] = {**cfg["memory"], "hidden_channels": hidden,
+                     "input_channels": hidden if placement == "after_backbone" else c}
+    if placement == "before_backbone":
+        cfg["head"] = {**cfg["head"], "in_channels": sum(cfg["backbone"]["num_upsample_filters"])}
+    if motion == "conv":
+        shift = required_shift_cells(mem)
+        cfg["motion"] = {"type": "conv", "channels": hidden, "max_shift_cells": shift, "init_cell_size": mem.cell_size,
+                         "chunk_channels": dla_chunk_channels(hidden, mem.ny, shift)}
+    elif motion == "interpolation":
+        cfg["motion"] = {"type": "interpolation", "channels": hidden, "x_range": list(mem.x_range),
+                         "y_range": list(mem.y_range), "cell_size": mem.cell_size}
+    elif motion == "preprocessing":
+        cfg["motion"] = {"type": "preprocessing", "channels": hidden}
+    else:
+        raise ValueError(f"motion must be 'conv', 'interpolation' or 'preprocessing', got {motion!r}")
+    MODELS.validate(cfg)  # ConfigError naming the problem, if any
+    return cfg

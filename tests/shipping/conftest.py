@@ -1,7 +1,7 @@
-"""Fixtures of the export tests: tiny models exported once per session, single-threaded torch.
+"""Fixtures of the shipping tests (export/ and runtime/): tiny models exported once per session.
 
-The same cache is used by tests/runtime (its conftest has the same `exported` fixture): an export
-lives in <pytest basetemp>/tp-exports/<model>, with the weights next to it, and is reused when present.
+An export lives in <pytest basetemp>/tp-exports/<model>, with the weights next to it, and is reused by
+every test below this folder; torch runs on one thread here.
 """
 
 from __future__ import annotations

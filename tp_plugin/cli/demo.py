@@ -118,6 +118,10 @@ def run(args: argparse.Namespace) -> int:
         raise CLIError(f"--threads must be >= 1, got {args.threads}")
     out = Path(args.out)
     _check_out(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise CLIError(f"--out {out}: cannot create the folder ({exc.strerror or exc})") from None
     import torch
 
     # torch only builds, traces and checks here; its spinning OpenMP pool would fight onnxruntime's
@@ -149,7 +153,6 @@ def run(args: argparse.Namespace) -> int:
 
     t0 = time.perf_counter()
     print(f"[3/6] exporting encoder.onnx + dense.onnx and linting dense.onnx for {TARGET}", flush=True)
-    out.mkdir(parents=True, exist_ok=True)
     try:
         result = export(model, out / "export", target=TARGET, preset=PRESET,
                         checkpoint=CHECKPOINT if CHECKPOINT.is_file() else None)

@@ -80,6 +80,9 @@ def load_checkpoint(model: Any, path: str) -> None:
         k = wrong[0]
         raise CLIError(f"{path}: does not fit the model ({len(wrong)} tensors of the wrong shape, e.g. {k} "
                        f"{tuple(data[k].shape)} instead of {tuple(expected[k].shape)})")
+    bad = [k for k, v in data.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if bad:
+        raise CLIError(f"{path}: {len(bad)} tensors hold NaN or inf, e.g. {bad[0]}")
     model.load_state_dict(data, strict=True)
 
 
@@ -93,6 +96,10 @@ def run(args: argparse.Namespace) -> int:
     opset = OPSET if args.opset is None else args.opset
     if opset < OPSET:
         raise CLIError(f"--opset {opset}: the encoder's scatter-max needs opset >= {OPSET}")
+    import onnx.defs
+
+    if opset > onnx.defs.onnx_opset_version():  # torch.onnx would silently emit its default opset instead
+        raise CLIError(f"--opset {opset}: the installed onnx knows opsets up to {onnx.defs.onnx_opset_version()}")
     out = Path(args.out)
     try:
         check_destination(out.absolute())

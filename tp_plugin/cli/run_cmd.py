@@ -145,12 +145,15 @@ def run(args: argparse.Namespace) -> int:
     if not totals:
         raise CLIError(f"{args.scans}: no usable scans")
     print(format_summary(detector, totals, resets, sum(len(b) for b in predictions.values())))
-    if out is not None:
-        n = write_boxes_jsonl(out, predictions)
-        print(f"wrote {n} detections of {len(predictions)} frames to {out}")
-    if gt_out is not None:
-        n = write_boxes_jsonl(gt_out, truth)
-        print(f"wrote {n} ground-truth boxes to {gt_out}")
+    for path, flag, boxes, what in ((out, "--out", predictions, f"detections of {len(predictions)} frames"),
+                                    (gt_out, "--gt", truth, "ground-truth boxes")):
+        if path is None:
+            continue
+        try:
+            n = write_boxes_jsonl(path, boxes)
+        except OSError as exc:
+            raise CLIError(f"{flag}: cannot write {path} ({exc.strerror or exc})") from None
+        print(f"wrote {n} {what} to {path}")
     return 0
 
 

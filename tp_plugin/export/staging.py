@@ -58,10 +58,14 @@ class StagedDir:
     def __enter__(self) -> Path:
         check_destination(self.dest)
         missing = [p for p in self.dest.parents if not p.exists()]
-        for parent in reversed(missing):
-            parent.mkdir()
-            self._created_parents.append(parent)
-        self.path = Path(tempfile.mkdtemp(prefix=f".{self.dest.name}.staging-", dir=self.dest.parent))
+        try:
+            for parent in reversed(missing):
+                parent.mkdir()
+                self._created_parents.append(parent)
+            self.path = Path(tempfile.mkdtemp(prefix=f".{self.dest.name}.staging-", dir=self.dest.parent))
+        except OSError as exc:  # e.g. a read-only or virtual file system, where os.access says yes to root
+            self.__exit__(None, None, None)
+            raise DestinationError(f"{self.dest}: cannot be written ({exc.strerror or exc})") from None
         self.path.chmod(0o777 & ~_umask())  # mkdtemp makes it 0o700; the shipped folder gets the usual mode
         return self.path
 

@@ -104,9 +104,19 @@ class StreamingDetector:
         self.spec = spec
         self.breaks = breaks or BreakPolicy()
         self.postprocess = postprocess or PostprocessConfig()
-        graphs = self.manifest["graphs"]
-        self.encoder = GraphSession(self.directory / ENCODER_FILE, graphs[ENCODER_FILE], threads)
-        self.dense = GraphSession(self.directory / DENSE_FILE, graphs[DENSE_FILE], threads)
+        try:
+            graphs = self.manifest["graphs"]
+            self.encoder = GraphSession(self.directory / ENCODER_FILE, graphs[ENCODER_FILE], threads)
+            self.dense = GraphSession(self.directory / DENSE_FILE, graphs[DENSE_FILE], threads)
+            if self.encoder.input_shape("points") != (1, self.n_points, self.point_dims):
+                raise ValueError(f"encoder.onnx takes points {self.encoder.input_shape('points')}, the runtime "
+                                 f"section says N_t = {self.n_points} and {self.point_dims} columns")
+            maps = {o.name: tuple(o.shape[-2:]) for s in (self.encoder, self.dense) for o in s.session.get_outputs()}
+            for name, g in (("bev", self.grid), ("cls_logits", self.head_grid)):
+                if maps[name] != (g.nx, g.ny):
+                    raise ValueError(f"{name} is {maps[name]} cells, the runtime grid gives {(g.nx, g.ny)}")
+        except (KeyError, TypeError, ValueError) as exc:  # the manifest's graph I/O does not fit the files
+            raise ManifestError(f"{self.directory}: manifest graphs section does not fit the files ({exc})") from None
         self._past: deque[Scan] = deque(maxlen=max(self.input_scans - 1, 1))
         self._clouds: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=max(self.window - 1, 1))
         self._prev: Scan | None = None

@@ -27,8 +27,11 @@ class GraphSession:
         if threads is not None:
             options.intra_op_num_threads = threads
             options.inter_op_num_threads = 1
-        self.session = ort.InferenceSession(str(self.path), options,
-                                            providers=providers or ["CPUExecutionProvider"])
+        try:
+            self.session = ort.InferenceSession(str(self.path), options,
+                                                providers=providers or ["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime's pybind errors (InvalidProtobuf, Fail, ...) share no base class
+            raise ValueError(f"{self.path.name}: onnxruntime cannot load it ({str(exc).splitlines()[0]})") from None
         self.inputs = {t["name"]: (tuple(t["shape"]), t["dtype"]) for t in spec["inputs"]}
         self.outputs = [t["name"] for t in spec["outputs"]]
         got_in = [i.name for i in self.session.get_inputs()]
@@ -36,6 +39,10 @@ class GraphSession:
         if got_in != list(self.inputs) or got_out != self.outputs:
             raise ValueError(f"{self.path.name}: graph I/O {got_in} -> {got_out} does not match the manifest "
                              f"{list(self.inputs)} -> {self.outputs}")
+        for arg in self.session.get_inputs():
+            if tuple(arg.shape) != self.inputs[arg.name][0]:
+                raise ValueError(f"{self.path.name}: graph input {arg.name!r} has shape {tuple(arg.shape)}, "
+                                 f"the manifest says {self.inputs[arg.name][0]}")
 
     def input_shape(self, name: str) -> tuple[int, ...]:
         return self.inputs[name][0]

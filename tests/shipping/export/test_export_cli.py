@@ -86,6 +86,7 @@ def _config_file(tmp_path: Path, cfg: object, name: str = "cfg.json") -> str:
         (["export", "pointpillars", "--preset", "huge", "--out", "{out}"], "huge"),
         (["export", "pointpillars", "--target", "xavier-dla", "--out", "{out}"], "xavier-dla"),
         (["export", "pointpillars", "--opset", "17", "--out", "{out}"], "opset >= 18"),
+        (["export", "pointpillars", "--opset", "99", "--out", "{out}"], "knows opsets up to"),
         (["export", "pointpillars", "--config", "{missing}", "--out", "{out}"], "no such file"),
         (["export", "pointpillars", "--config", "{badjson}", "--out", "{out}"], "not valid JSON"),
         (["export", "pointpillars", "--config", "{other}", "--out", "{out}"], "is for model 'mf_pointpillars'"),
@@ -139,3 +140,21 @@ def test_preset_and_config_are_exclusive(tmp_path):
     assert done.returncode == 2
     assert done.stderr.strip().splitlines()[-1].startswith("tp export: error: argument --config")
     assert "Traceback" not in done.stderr
+
+
+def test_unwritable_out_and_non_finite_checkpoint_are_exit_2(tmp_path, capsys):
+    """/proc refuses mkdir even for root (where os.access says yes); NaN weights would ship silently."""
+    import torch
+
+    assert main(["export", "pointpillars", "--preset", "tiny", "--out", "/proc/tp-no-such/x"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("tp export: error:") and len(err.splitlines()) == 1 and "cannot be written" in err
+    load_builtins()
+    state = MODELS.build(MODELS.preset_config("pointpillars", "tiny")).state_dict()
+    state["encoder.linear.weight"] = torch.full_like(state["encoder.linear.weight"], float("nan"))
+    torch.save(state, tmp_path / "nan.pt")
+    assert main(["export", "pointpillars", "--preset", "tiny", "--checkpoint", str(tmp_path / "nan.pt"),
+                 "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "NaN or inf, e.g. encoder.linear.weight" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "o").exists()

@@ -45,3 +45,6 @@ def test_demo_refuses_a_foreign_folder(tmp_path, capsys):
     assert main(["demo", "--frames", "3", "--out", str(tmp_path / "new")]) == 2
     assert "--frames must be in [10, 200]" in capsys.readouterr().err
     assert not (tmp_path / "new").exists()
+    assert main(["demo", "--out", "/proc/tp-demo-x"]) == 2  # fails at once, before any work
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("tp demo: error: --out") and "cannot create" in err and len(err.splitlines()) == 1

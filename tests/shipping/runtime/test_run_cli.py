@@ -151,6 +151,44 @@ def test_tampered_export_is_refused(exported, tmp_path, capsys):
     assert "sha256 does not match" in capsys.readouterr().err
 
 
+def _bad_dense(folder: Path, manifest: dict) -> None:
+    import hashlib
+
+    (folder / "dense.onnx").write_bytes(b"junk")  # with a matching sha256: onnxruntime cannot load it
+    manifest["files"]["dense.onnx"]["sha256"] = hashlib.sha256(b"junk").hexdigest()
+
+
+@pytest.mark.parametrize(
+    ("tamper", "message"),
+    [
+        (lambda d, m: m["graphs"]["dense.onnx"]["inputs"][0].update(shape=[1, 2]), "'bev' has shape"),
+        (lambda d, m: m["runtime"].update(n_points=0), "N_t = 0"),
+        (lambda d, m: m["runtime"]["grid"].update(cell_size=-1.0), "bev is"),
+        (lambda d, m: m["runtime"]["head_grid"].update(cell_size=0.8), "cls_logits is"),
+        (_bad_dense, "onnxruntime cannot load it"),
+    ],
+)
+def test_manifest_that_does_not_fit_the_graphs_is_exit_2(tamper, message, exported, tmp_path, capsys):
+    """Edits the sha256 check cannot see (the manifest itself) must not run into a traceback or wrong boxes."""
+    _, folder = exported(STREAM_MODEL)
+    copy = tmp_path / "copy"
+    shutil.copytree(folder, copy)
+    manifest = json.loads((copy / "manifest.json").read_text())
+    tamper(copy, manifest)
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    assert main(["run", str(copy), "--data", "synthetic", "--frames", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("tp run: error:") and len(err.splitlines()) == 1 and message in err, err
+
+
+def test_unwritable_out_is_one_line_and_exit_2(exported, capsys):
+    _, folder = exported(STREAM_MODEL)
+    assert main(["run", str(folder), "--data", "synthetic", "--frames", "1", "--quiet",
+                 "--out", "/proc/tp-pred.jsonl"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("tp run: error: --out: cannot write") and len(err.splitlines()) == 1
+
+
 def test_subprocess_run(exported):
     _, folder = exported(STREAM_MODEL)
     done = subprocess.run([str(TP), "run", str(folder), "--data", "synthetic", "--frames", "3", "--threads", "1",

@@ -54,7 +54,24 @@ def check_encoder_backbone(encoder: PillarFeatureEncoder, backbone: PointPillars
         raise ValueError(f"the {g.nx} x {g.ny} pillar grid is not divisible by the backbone's total stride {s}")
 
 
-class PillarDetector(nn.Module):
+class PillarGeometry:
+    """The grids of a detector with `.encoder` (the pillar grid) and `.dense.backbone` (its output stride)."""
+
+    encoder: PillarFeatureEncoder
+    dense: nn.Module
+
+    @property
+    def grid(self) -> BevGrid:
+        """The pillar grid (L x W cells)."""
+        return self.encoder.grid
+
+    @property
+    def head_grid(self) -> BevGrid:
+        """The grid of the head maps, for decode: the pillar grid downsampled by the backbone stride."""
+        return self.grid.downsampled(self.dense.backbone.stride)
+
+
+class PillarDetector(PillarGeometry, nn.Module):
     """A single-pass pillar detector: encoder -> dense (backbone + head). Subclasses set the inputs.
 
     forward(points (B, N, D) float32, mask (B, N) bool) -> HeadOutput on the head grid
@@ -76,16 +93,6 @@ class PillarDetector(nn.Module):
         self.dense = DenseDetector(backbone, head)
         self.n_points = n_points
         self.num_scans = num_scans
-
-    @property
-    def grid(self) -> BevGrid:
-        """The pillar grid (L x W cells)."""
-        return self.encoder.grid
-
-    @property
-    def head_grid(self) -> BevGrid:
-        """The grid of the head maps, for decode: the pillar grid downsampled by the backbone stride."""
-        return self.grid.downsampled(self.dense.backbone.stride)
 
     @property
     def point_dims(self) -> int:
@@ -139,6 +146,13 @@ class PillarDetectorConfig(ConfigModel):
                 f"cell {enc.cell_size} m) is not divisible by the backbone's total stride {s}"
             )
         return self
+
+
+def check_point_dims(cfg: Any, expected: int, columns: str, model: str) -> None:
+    """ValueError unless the encoder takes `expected` point columns (named in `columns`)."""
+    if cfg.encoder.point_dims != expected:
+        raise ValueError(f"encoder.point_dims must be {expected} ({columns}) for {model}, "
+                         f"got {cfg.encoder.point_dims}")
 
 
 def check_head_input(cfg: Any, channels: int, source: str) -> None:

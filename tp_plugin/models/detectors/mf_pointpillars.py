@@ -22,6 +22,7 @@ from .common import (
     build_components,
     channel_preset,
     check_head_input,
+    check_point_dims,
 )
 
 
@@ -46,9 +47,7 @@ class MFPointPillarsConfig(PillarDetectorConfig):
 
     @model_validator(mode="after")
     def _check_inputs(self) -> MFPointPillarsConfig:
-        if self.encoder.point_dims != 5:
-            raise ValueError(f"encoder.point_dims must be 5 (x, y, z, intensity, time_lag) for "
-                             f"mf_pointpillars, got {self.encoder.point_dims}")
+        check_point_dims(self, 5, "x, y, z, intensity, time_lag", "mf_pointpillars")
         check_head_input(self, self.backbone.out_channels, "backbone")
         return self
 

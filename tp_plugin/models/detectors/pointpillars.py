@@ -17,6 +17,7 @@ from .common import (
     build_components,
     channel_preset,
     check_head_input,
+    check_point_dims,
 )
 
 
@@ -36,9 +37,7 @@ class PointPillarsConfig(PillarDetectorConfig):
 
     @model_validator(mode="after")
     def _check_inputs(self) -> PointPillarsConfig:
-        if self.encoder.point_dims != 4:
-            raise ValueError(f"encoder.point_dims must be 4 (x, y, z, intensity) for pointpillars, "
-                             f"got {self.encoder.point_dims}")
+        check_point_dims(self, 4, "x, y, z, intensity", "pointpillars")
         check_head_input(self, self.backbone.out_channels, "backbone")
         return self
 

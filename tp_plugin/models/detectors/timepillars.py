@@ -39,7 +39,7 @@ from ..inputs import scan_points
 from ..memory import ConvGRU
 from ..motion import ConvMotion, check_transform6, identity_transform6, make_ego_map
 from ..pillars import collate, prepare_points
-from .common import check_encoder_backbone
+from .common import PillarGeometry, check_encoder_backbone
 from .timepillars_config import PRESETS, TimePillarsConfig, variant_config
 
 Placement = Literal["after_backbone", "before_backbone"]
@@ -128,7 +128,7 @@ class TimePillarsDense(nn.Module):
         return DenseOutput(self.decode(hidden), hidden)
 
 
-class TimePillars(nn.Module):
+class TimePillars(PillarGeometry, nn.Module):
     """Recurrent pillar detector. Streaming: `step`; whole sequences: `forward` / `forward_train`."""
 
     recurrent = True
@@ -148,16 +148,6 @@ class TimePillars(nn.Module):
         self.point_dims = 4
 
     # -- geometry --------------------------------------------------------------------------------
-    @property
-    def grid(self) -> BevGrid:
-        """The pillar grid."""
-        return self.encoder.grid
-
-    @property
-    def head_grid(self) -> BevGrid:
-        """The grid of the head maps (for decode)."""
-        return self.grid.downsampled(self.dense.backbone.stride)
-
     @property
     def memory_grid(self) -> BevGrid:
         """The grid of the hidden state and of the ego map."""

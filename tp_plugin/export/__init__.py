@@ -8,8 +8,7 @@ parity (onnxruntime against torch eager).
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from tp_plugin._lazy import lazy_exports
 
 _EXPORTS = {
     "export": "gate",
@@ -28,10 +27,4 @@ _EXPORTS = {
     "ParityReport": "parity",
 }
 
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str) -> Any:
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__, __all__ = lazy_exports(__name__, _EXPORTS)

@@ -7,8 +7,7 @@ numpy-only parts does not import torch.
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from tp_plugin._lazy import lazy_exports
 
 _EXPORTS = {
     "decode_head_maps": "decode",
@@ -22,10 +21,4 @@ _EXPORTS = {
     "postprocess": "pipeline",
 }
 
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str) -> Any:
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__, __all__ = lazy_exports(__name__, _EXPORTS)

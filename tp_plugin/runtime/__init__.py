@@ -6,8 +6,7 @@ session (GraphSession: one graph on onnxruntime), egomotion (the ego map fed to 
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from tp_plugin._lazy import lazy_exports
 
 _EXPORTS = {
     "StreamingDetector": "detector",
@@ -17,10 +16,4 @@ _EXPORTS = {
     "GraphSession": "session",
 }
 
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str) -> Any:
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__, __all__ = lazy_exports(__name__, _EXPORTS)

@@ -24,11 +24,11 @@ import os
 import platform
 import statistics
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import torch
+from docs_section import replace_section
 
 from tp_plugin.data.types import BevGrid
 from tp_plugin.models.motion import BilinearWarp, ConvMotion, NoWarp
@@ -99,23 +99,6 @@ def markdown(results: dict[str, tuple[float, float]], times: dict[str, float], a
     return "\n".join(lines) + "\n"
 
 
-def write_section(path: Path, section: str) -> None:
-    """Replace this script's section of a markdown file (or append it), atomically."""
-    text = path.read_text() if path.exists() else "# Benchmarks\n"
-    lines = text.splitlines(keepends=True)
-    start = next((i for i, line in enumerate(lines) if line.rstrip() == SECTION), None)
-    if start is None:
-        new = text.rstrip("\n") + "\n\n" + section
-    else:
-        end = next((i for i in range(start + 1, len(lines)) if lines[i].startswith("## ")), len(lines))
-        tail = "".join(lines[end:])
-        new = "".join(lines[:start]) + section + ("\n" + tail if tail else "")
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(fd, "w") as f:
-        f.write(new)
-    os.replace(tmp, path)
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=1500, help="training steps of the conv variant")
@@ -154,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     section = markdown(results, times, args, losses)
     print(section)
     if args.write_docs is not None:
-        write_section(args.write_docs, section)
+        replace_section(args.write_docs, SECTION, section)
     return 0
 
 

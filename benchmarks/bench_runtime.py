@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 
 import torch
+from docs_section import replace_section
 
 SECTION = "## Export and runtime"
 STAGES = ("prepare", "encoder", "dense", "postprocess", "total")
@@ -90,23 +91,6 @@ def section(rows: list[dict[str, object]], argv: list[str], threads: int) -> str
     return "\n".join(lines) + "\n"
 
 
-def write_section(path: Path, text: str) -> None:
-    """Replace the SECTION of a markdown file (or append it), atomically."""
-    old = path.read_text() if path.exists() else "# Benchmarks\n"
-    lines = old.splitlines(keepends=True)
-    start = next((i for i, line in enumerate(lines) if line.rstrip() == SECTION), None)
-    if start is None:
-        new = old.rstrip("\n") + "\n\n" + text
-    else:
-        end = next((i for i in range(start + 1, len(lines)) if lines[i].startswith("## ")), len(lines))
-        tail = "".join(lines[end:])
-        new = "".join(lines[:start]) + text + ("\n" + tail if tail else "")
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(fd, "w") as f:
-        f.write(new)
-    os.replace(tmp, path)
-
-
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -132,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
                    args.threads)
     print(text)
     if args.write_docs is not None:
-        write_section(args.write_docs, text)
+        replace_section(args.write_docs, SECTION, text)
         print(f"wrote the '{SECTION}' section of {args.write_docs}")
     return 0
 

@@ -3,6 +3,7 @@
 from .config import Component, ConfigModel, deep_merge, to_dict
 from .errors import (
     ConfigError,
+    ContractError,
     DuplicateEntryError,
     PluginLoadError,
     RegistryError,
@@ -15,6 +16,7 @@ __all__ = [
     "Component",
     "ConfigError",
     "ConfigModel",
+    "ContractError",
     "DuplicateEntryError",
     "Entry",
     "PluginInfo",

@@ -37,6 +37,10 @@ class ConfigError(RegistryError, ValueError):
         super().__init__(f"invalid config: {text}")
 
 
+class ContractError(RegistryError, TypeError):
+    """An entry or a built object that lacks what its registry's contract requires (the message names it)."""
+
+
 class PluginLoadError(RegistryError):
     """An entry-point plugin that could not be imported or does not name an entry."""
 

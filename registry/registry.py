@@ -12,7 +12,15 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from .config import ConfigModel, deep_merge, to_dict, validate_entry_config
-from .errors import ConfigError, DuplicateEntryError, PluginLoadError, RegistryError, UnknownEntryError, suggest
+from .errors import (
+    ConfigError,
+    ContractError,
+    DuplicateEntryError,
+    PluginLoadError,
+    RegistryError,
+    UnknownEntryError,
+    suggest,
+)
 from .plugins import PluginIndex, PluginInfo
 
 
@@ -56,10 +64,16 @@ class Entry:
 class Registry:
     """Named entries of one kind (models, backbones, ...). Nothing is imported from config strings."""
 
-    def __init__(self, kind: str, entry_point_group: str | None = None) -> None:
+    def __init__(self, kind: str, entry_point_group: str | None = None, *,
+                 check_entry: Callable[[Entry], None] | None = None,
+                 check_built: Callable[[Any, str], None] | None = None) -> None:
+        """`check_entry(entry)` runs when an entry is added or a plugin is loaded, `check_built(obj, name)` on
+        every built object; either raises (any exception, its message naming what is missing) to refuse."""
         self.kind = kind
         self._entries: dict[str, Entry] = {}
         self._plugins = PluginIndex(entry_point_group) if entry_point_group else None
+        self._check_entry = check_entry
+        self._check_built = check_built
 
     # -- registration -------------------------------------------------------------------------
     def register(
@@ -90,7 +104,18 @@ class Registry:
                 f"{self.kind} {entry.name!r} is already registered by {old.origin}; "
                 f"{entry.origin} cannot take the name (pass override=True to replace it)"
             )
+        self._run_entry_check(entry)
         self._entries[entry.name] = entry
+
+    def _run_entry_check(self, entry: Entry) -> None:
+        if self._check_entry is None:
+            return
+        try:
+            self._check_entry(entry)
+        except RegistryError:
+            raise
+        except Exception as exc:  # the contract's own message names the missing member
+            raise ContractError(f"{self.kind} {entry.name!r} ({entry.origin}) is refused: {exc}") from None
 
     # -- lookup -------------------------------------------------------------------------------
     def list(self, pattern: str | None = None) -> list[str]:
@@ -128,6 +153,8 @@ class Registry:
             raise PluginLoadError(info.name, info.distribution, info.value,
                                   TypeError(f"entry point must name an Entry or a builder, got {type(obj).__name__}"))
         entry.source, entry.version = info.distribution, info.version
+        if self._check_entry is not None:
+            self._check_entry(entry)  # an exception here is reported as the plugin's load error
         return entry
 
     def plugins(self) -> list[PluginInfo]:
@@ -198,6 +225,11 @@ class Registry:
             raise
         except ValueError as exc:  # a constructor refusing a value the config model let through
             raise ConfigError([(self.kind, f"{validated.type_name} cannot be built: {exc}")]) from exc
+        if self._check_built is not None:
+            try:
+                self._check_built(obj, validated.type_name)
+            except Exception as exc:  # the contract's own message names the missing member
+                raise ContractError(f"{self.kind} {validated.type_name!r} is refused: {exc}") from None
         with contextlib.suppress(AttributeError):  # objects that refuse attributes keep no config
             obj.config = to_dict(validated)
         return obj

@@ -7,9 +7,33 @@ entry-point group `tp_plugin.models` and are imported only when built.
 
 from __future__ import annotations
 
-from registry import Registry
+import typing
+from typing import Any
 
-MODELS = Registry("model", entry_point_group="tp_plugin.models")
+from registry import Entry, Registry
+
+
+def _check_model_entry(entry: Entry) -> None:
+    """Registration-time contract check on the class a model builder says it returns (if it says)."""
+    try:
+        returned = typing.get_type_hints(entry.builder).get("return")
+    except Exception:  # unresolvable annotations: the built object is checked instead
+        return
+    if isinstance(returned, type):
+        from tp_plugin.models.protocol import check_detector_class
+
+        check_detector_class(returned, entry.name)
+
+
+def _check_model(obj: Any, name: str) -> None:
+    """Build-time contract check: every built model implements tp_plugin.models.protocol.Detector."""
+    from tp_plugin.models.protocol import check_detector
+
+    check_detector(obj, name)
+
+
+MODELS = Registry("model", entry_point_group="tp_plugin.models", check_entry=_check_model_entry,
+                  check_built=_check_model)
 ENCODERS = Registry("encoder")  # pillarization + pillar feature encoder: points -> BEV pseudo-image
 BACKBONES = Registry("backbone")  # BEV pseudo-image -> feature map
 MEMORY = Registry("memory")  # recurrent units over the feature map

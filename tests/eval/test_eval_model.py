@@ -13,6 +13,7 @@ from tp_plugin import registries
 from tp_plugin.cli.main import main
 from tp_plugin.eval.inference import CheckpointError, load_checkpoint, predict_frames
 from tp_plugin.eval.jsonl import read_boxes_jsonl
+from tp_plugin.models.weights import save_weights
 from tp_plugin.postprocess.pipeline import PostprocessConfig, postprocess
 
 
@@ -24,9 +25,7 @@ def tiny_model() -> torch.nn.Module:
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("ckpt") / "pp_tiny.pt"
-    torch.save({"model": tiny_model().state_dict(), "epoch": 0}, path)
-    return path
+    return save_weights(tiny_model(), tmp_path_factory.mktemp("ckpt") / "pp_tiny.safetensors")
 
 
 def test_model_mode_equals_file_mode_on_saved_boxes(checkpoint: Path, tmp_path: Path,
@@ -73,23 +72,28 @@ def test_predict_frames_equals_direct_postprocess() -> None:
 
 
 def test_checkpoint_errors(tmp_path: Path) -> None:
+    """The old import path keeps working; it is tp_plugin.models.weights.load_weights underneath."""
+    from safetensors.torch import save_file
+
+    from tp_plugin.models import weights
+
+    assert CheckpointError is weights.CheckpointError
     model = tiny_model()
     with pytest.raises(CheckpointError, match="does not exist"):
-        load_checkpoint(model, tmp_path / "nope.pt")
-    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
-    with pytest.raises(CheckpointError, match="cannot be read"):
-        load_checkpoint(model, tmp_path / "junk.pt")
-    torch.save({"epoch": 3}, tmp_path / "empty.pt")
-    with pytest.raises(CheckpointError, match="holds no state dict"):
-        load_checkpoint(model, tmp_path / "empty.pt")
+        load_checkpoint(model, tmp_path / "nope.safetensors")
+    (tmp_path / "junk.bin").write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="not a safetensors file"):
+        load_checkpoint(model, tmp_path / "junk.bin")
+    torch.save({"model": model.state_dict(), "epoch": 3}, tmp_path / "old.pt")  # pickle files are no longer read
+    with pytest.raises(CheckpointError, match="not a safetensors file"):
+        load_checkpoint(model, tmp_path / "old.pt")
     state = model.state_dict()
     state.pop(next(iter(state)))
     state["extra.weight"] = torch.zeros(1)
-    torch.save(state, tmp_path / "partial.pt")
-    with pytest.raises(CheckpointError, match=r"missing .*; unexpected extra\.weight"):
-        load_checkpoint(model, tmp_path / "partial.pt")
-    torch.save(tiny_model().state_dict(), tmp_path / "plain.pt")
-    load_checkpoint(model, tmp_path / "plain.pt")  # a bare state dict loads too
+    save_file(state, str(tmp_path / "partial.safetensors"))
+    with pytest.raises(CheckpointError, match=r"1 missing .*; 1 unexpected \(extra\.weight\)"):
+        load_checkpoint(model, tmp_path / "partial.safetensors")
+    load_checkpoint(model, save_weights(tiny_model(), tmp_path / "plain.safetensors"))
 
 
 def test_model_mode_input_errors(checkpoint: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -98,7 +102,7 @@ def test_model_mode_input_errors(checkpoint: Path, tmp_path: Path, capsys: pytes
         (["--model", "pointpillars"], "needs --model, --checkpoint and --data (missing --checkpoint, --data)"),
         ([*base, "--gt", str(tmp_path / "g.jsonl")], "--gt cannot be combined"),
         (["--model", "nopillars", "--checkpoint", str(checkpoint), "--data", "synthetic"], "unknown model type"),
-        ([*base[:4], "--checkpoint", str(tmp_path / "x.pt"), "--data", "synthetic"], "does not exist"),
+        ([*base[:4], "--checkpoint", str(tmp_path / "x.safetensors"), "--data", "synthetic"], "does not exist"),
         ([*base[:6], "--data", "zod"], "unknown dataset type 'zod'"),
         ([*base, "--score-threshold", "0.1", "0.2"], "1 or 3 score thresholds"),
         ([*base, "--frames", "0"], "--frames and --batch-size must be >= 1"),
@@ -110,30 +114,32 @@ def test_model_mode_input_errors(checkpoint: Path, tmp_path: Path, capsys: pytes
         assert main(["eval", *argv]) == 2, argv
         err = capsys.readouterr().err.strip().splitlines()
         assert err and err[-1].startswith("tp eval: error: ") and message in err[-1], (argv, err)
-    mf = tmp_path / "mf.pt"  # weights of another architecture
-    registries.load_builtins()
-    torch.save(registries.MODELS.build(registries.MODELS.preset_config("mf_pointpillars", "tiny")).state_dict(), mf)
+    registries.load_builtins()  # weights of another architecture
+    mf = save_weights(registries.MODELS.build(registries.MODELS.preset_config("mf_pointpillars", "tiny")),
+                      tmp_path / "mf.safetensors")
     assert main(["eval", *base[:4], "--checkpoint", str(mf), "--data", "synthetic"]) == 2
     err = capsys.readouterr().err
-    assert err.startswith("tp eval: error: ") and "does not fit the model" in err and len(err.splitlines()) == 1
+    assert err.startswith("tp eval: error: ") and len(err.splitlines()) == 1
+    assert "model config differs from the checkpoint's (model vs file): " in err and "type \"pointpillars\" vs" in err
 
 
 def test_recurrent_timepillars_is_evaluated_on_its_keyframe() -> None:
-    """predict_frames runs each frame's past scans and keyframe from a reset and keeps the keyframe's
-    maps; the oracle streams the same scans one by one through TimePillars.step, carrying the state."""
+    """predict_frames streams TimePillars warm: each frame's past scans (up to past_scans, 10 by default)
+    and keyframe from a reset, keeping the keyframe's maps; the oracle streams the same scans one by one
+    through TimePillars.step, carrying the state."""
     import tp_plugin.data.synthetic  # noqa: F401
 
     registries.load_builtins()
     torch.manual_seed(1)
     model = registries.MODELS.build(registries.MODELS.preset_config("timepillars", "tiny")).eval()
-    assert model.recurrent and model.num_scans > 1
+    assert model.state_kind == "hidden" and model.num_scans > 1
     cfg = registries.DATASETS.preset_config("synthetic", "fast")
     cfg.update(split="val", num_frames=2, x_range=list(model.grid.x_range), y_range=list(model.grid.y_range))
     frames = [registries.DATASETS.build(cfg)[i] for i in range(2)]
     post = PostprocessConfig(score_threshold=0.0, max_candidates=200, top_k=30)
     gt, pred = predict_frames(model, frames, post, batch_size=2)
-    seq = model.prepare(frames)
-    assert len(seq.points) == model.num_scans  # keyframe + its newest past scans
+    seq = model.prepare(frames, num_scans=11)
+    assert len(seq.points) == 11  # keyframe + all 10 past scans the fast world gives
     state = None
     with torch.no_grad():
         for t, (points, mask) in enumerate(zip(seq.points, seq.masks, strict=True)):
@@ -144,3 +150,5 @@ def test_recurrent_timepillars_is_evaluated_on_its_keyframe() -> None:
         np.testing.assert_allclose(pred[frame.frame_id].center, boxes.center, atol=1e-4)
         np.testing.assert_allclose(pred[frame.frame_id].score, boxes.score, atol=1e-5)
         assert len(boxes) == 30
+    _, short = predict_frames(model, frames, post, batch_size=2, past_scans=2)  # fewer past scans: other maps
+    assert any(not np.allclose(short[f.frame_id].score, pred[f.frame_id].score) for f in frames)

@@ -52,7 +52,7 @@ def test_presets_build_and_round_trip(name: str, preset: str) -> None:
     assert model.head_grid.cell_size == pytest.approx(0.4)
     assert model.n_points == (200_000 if preset == "zod-120m" else 16_384)
     assert model.point_dims == (5 if name == "mf_pointpillars" else 4)
-    assert model.num_scans == (3 if name == "mf_pointpillars" else 1) and model.recurrent is False
+    assert model.num_scans == (3 if name == "mf_pointpillars" else 1) and model.state_kind == "none"
 
 
 @pytest.mark.parametrize("name", NAMES)

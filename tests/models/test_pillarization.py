@@ -207,3 +207,25 @@ def test_pillarizer_rejects_bad_batches() -> None:
         pz(torch.zeros(1, 8, 5), torch.ones(1, 8, dtype=torch.bool))
     with pytest.raises(ValueError, match=r"mask must have shape \(B, N\)"):
         pz(good, torch.ones(1, 7, dtype=torch.bool))
+
+
+def test_range_aware_subsampling_thins_near_points_first() -> None:
+    from tp_plugin.models.pillars import range_aware_keep
+
+    rng = np.random.default_rng(0)
+    r = np.concatenate([rng.uniform(2, 20, 90_000), rng.uniform(100, 120, 1_000)])  # dense near, sparse far
+    phi = rng.uniform(-0.5, 0.5, len(r))
+    pts = np.stack([r * np.cos(phi), r * np.sin(phi), np.zeros_like(r), np.ones_like(r)], 1).astype(np.float32)
+    keep = range_aware_keep(pts, 20_000, np.random.default_rng(1))
+    assert len(keep) == 20_000 and len(np.unique(keep)) == 20_000 and np.all(np.diff(keep) > 0)
+    far = r[keep] >= 100
+    assert far.sum() >= 990  # (nearly) every far point survives
+    uniform = np.random.default_rng(1).choice(len(r), 20_000, replace=False)
+    assert (r[uniform] >= 100).sum() < 300  # uniform thinning keeps about 22% of them
+    a, ma = match_point_count(pts, 20_000, training=False, mode="range_aware")
+    b, _ = match_point_count(pts, 20_000, training=False, mode="range_aware")
+    assert np.array_equal(a, b) and ma.all()  # deterministic in evaluation
+    _, mask = match_point_count(pts[:100], 20_000, training=True, mode="range_aware")
+    assert mask.sum() == 100  # fewer points than N_t: padded as before
+    with pytest.raises(ValueError, match="subsample mode"):
+        match_point_count(pts, 10, mode="nearest")

@@ -16,6 +16,7 @@ from tp_plugin.models.aux import aux_occupancy_loss, previous_occupancy_target
 from tp_plugin.models.detectors.timepillars import PointWindow, TimePillars
 from tp_plugin.models.detectors.timepillars_config import variant_config
 from tp_plugin.models.head import HeadOutput
+from tp_plugin.models.protocol import RecurrentDetector, SequenceBatch
 from tp_plugin.registries import MODELS, load_builtins
 
 load_builtins()
@@ -57,7 +58,8 @@ def test_presets_build_from_their_config_and_round_trip(preset: str) -> None:
     again = MODELS.build(json.loads(json.dumps(model.config)))
     assert again.config == model.config
     assert {k: v.shape for k, v in again.state_dict().items()} == {k: v.shape for k, v in model.state_dict().items()}
-    assert model.recurrent and not model.preprocessing and model.aux_head is not None
+    assert model.state_kind == "hidden" and not model.preprocessing and model.aux_head is not None
+    assert isinstance(model, RecurrentDetector)
     head = model.head_grid
     assert model.memory_grid == head and model.zero_state(1).shape == (1, 64 if preset == "zod-120m" else 16,
                                                                       head.nx, head.ny)
@@ -109,7 +111,7 @@ def test_reset_equals_feeding_a_zero_state_through_the_same_graph(motion: str) -
 def test_gradients_reach_every_trainable_parameter_with_the_aux_loss(placement: str) -> None:
     model = build("conv", placement).train()
     pts, masks = clouds(3, batch=2)
-    out = model.forward_train(pts, masks, transforms(2, 3))
+    out = model.forward_train(SequenceBatch(tuple(pts), tuple(masks), transforms(2, 3)))
     side = 64 if placement == "after_backbone" else 128
     assert len(out.heads) == 3 and len(out.aux_logits) == len(out.aux_targets) == 2
     assert out.aux_logits[0].shape == out.aux_targets[0].shape == (2, 1, side, side)
@@ -125,8 +127,43 @@ def test_gradients_reach_every_trainable_parameter_with_the_aux_loss(placement: 
 def test_other_variants_have_no_aux_task(motion: str) -> None:
     model = build(motion)
     pts, masks = clouds(2)
-    out = model.forward_train(pts, masks, transforms(2, 2))
+    out = model.forward_train(SequenceBatch(tuple(pts), tuple(masks), transforms(2, 2)))
     assert model.aux_head is None and out.aux_logits == () and float(model.aux_loss(out)) == 0.0
+
+
+@pytest.mark.parametrize("motion", ["conv", "preprocessing"])
+def test_truncated_warm_up_gives_the_full_sequence_maps_and_grads_only_on_the_keyframe(motion: str) -> None:
+    model = build(motion).eval()
+    pts, masks = clouds(4)
+    batch = SequenceBatch(tuple(pts), tuple(masks), transforms(2, 4) if motion == "conv" else None)
+    if motion == "preprocessing":  # as prepare gives it: one window already in the key frame
+        model.num_scans = 4
+        batch = SequenceBatch(tuple(pts), tuple(masks), torch.tensor([1.0, 0, 0, 1, 0, 0]).repeat(2, 4, 1))
+    with torch.no_grad():
+        full = model.forward_train(batch, grad_steps=None)
+    cut = model.forward_train(batch, grad_steps=1)
+    assert len(full.heads) == 4 and len(cut.heads) == 1
+    torch.testing.assert_close(cut.heads[0].cls_logits, full.heads[-1].cls_logits, atol=1e-5, rtol=1e-5)
+    cut.heads[0].cls_logits.sum().backward()  # the keyframe pass carries gradients
+    assert model.encoder.linear.weight.grad is not None
+    if motion == "conv":
+        torch.testing.assert_close(cut.state, full.state, atol=1e-5, rtol=1e-5)
+        assert len(cut.aux_logits) == 1  # the keyframe's compensated state, supervised by scan 3
+
+
+def test_forward_train_continues_from_a_given_state_like_the_stream() -> None:
+    model = build("conv").eval()
+    pts, masks = clouds(4)
+    tr = transforms(2, 4)
+    with torch.no_grad():
+        first = model.forward_train(SequenceBatch(tuple(pts[:2]), tuple(masks[:2]), tr[:, :2]))
+        rest = model.forward_train(SequenceBatch(tuple(pts[2:]), tuple(masks[2:]), tr[:, 2:]), state=first.state)
+        whole = model(pts, masks, tr)
+    torch.testing.assert_close(rest.heads[-1].box, whole[-1].box, atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="SequenceBatch"):
+        model.forward_train((pts, masks))
+    with pytest.raises(ValueError, match="grad_steps"):
+        model.forward_train(SequenceBatch(tuple(pts), tuple(masks), tr), grad_steps=0)
 
 
 def test_previous_occupancy_target_against_a_hand_computation() -> None:

@@ -9,9 +9,11 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 from registry import DuplicateEntryError, PluginLoadError
 from tp_plugin.cli.main import main
+from tp_plugin.models.protocol import FrameBatch
 from tp_plugin.registries import MODELS, load_builtins
 
 
@@ -23,22 +25,49 @@ def test_fixture_plugin_is_listed_without_import_and_builds(with_plugin):
     info = {p.name: p for p in MODELS.plugins()}["fixture_bev_net"]
     assert (info.distribution, info.version, info.loaded) == ("tp-fixture-plugin", "1.2.3", False)
 
-    import torch
-
-    model = MODELS.build({"type": "fixture_bev_net", "hidden": [4]})
+    model = MODELS.build({"type": "fixture_bev_net", "hidden": [4, 4, 4]})
     assert "tp_fixture_plugin.models" in sys.modules
-    assert model(torch.zeros(1, 8, 5, 5)).shape == (1, 4, 5, 5)
-    assert model.config == {"type": "fixture_bev_net", "in_channels": 8, "hidden": [4], "num_classes": 4}
+    points, mask = torch.zeros(1, 1024, 4), torch.zeros(1, 1024, dtype=torch.bool)
+    out = model.forward_train(FrameBatch(points, mask))
+    assert out.heads[0].cls_logits.shape == (1, 4, 16, 16) and model.state_kind == "none"
+    assert model.config == {"type": "fixture_bev_net", "channels": 8, "hidden": [4, 4, 4], "n_points": 1024}
     assert MODELS.build(model.config).config == model.config
     desc = MODELS.describe("fixture_bev_net")
     assert desc["source"] == "tp-fixture-plugin" and desc["version"] == "1.2.3"
-    assert MODELS.preset_config("fixture_bev_net", "wide")["hidden"] == [64, 64]
+    assert MODELS.preset_config("fixture_bev_net", "wide")["hidden"] == [16, 32, 64]
 
 
 def test_plugin_given_as_bare_builder(with_plugin):
     model = MODELS.build({"type": "fixture_builder_only", "width": 3})
-    assert model.weight.shape == (3, 3, 1, 1)
+    assert model.encoder.out_channels == 3
     assert MODELS.describe("fixture_builder_only")["summary"].startswith("Fixture plugin given as a bare builder")
+
+
+def test_plugin_model_without_the_detector_contract_is_refused_naming_the_members(with_plugin):
+    with pytest.raises(PluginLoadError) as info:
+        MODELS.get("fixture_not_a_detector")
+    msg = str(info.value)
+    assert "fixture_not_a_detector" in msg and "tp-fixture-plugin" in msg
+    assert "missing state_kind, grid, head_grid, prepare, forward_train, step, zero_state, aux_loss" in msg
+    errors = {p.name: p.error for p in MODELS.plugins()}
+    assert "detector contract" in errors["fixture_not_a_detector"]
+    MODELS.build({"type": "fixture_builder_only"})  # the other plugins and the built-ins are unaffected
+
+
+def test_built_object_without_the_contract_is_refused_at_build():
+    from registry import ConfigModel, ContractError, Entry, Registry
+    from tp_plugin.registries import _check_model, _check_model_entry
+
+    class Cfg(ConfigModel):
+        width: int = 2
+
+    def unannotated(cfg: Cfg):  # no return annotation: only the built object can be checked
+        return torch.nn.Conv2d(cfg.width, cfg.width, 1)
+
+    reg = Registry("model", check_entry=_check_model_entry, check_built=_check_model)
+    reg.add(Entry("bare", unannotated, Cfg))
+    with pytest.raises(ContractError, match=r"model 'bare' is refused: .*missing encoder, dense, n_points"):
+        reg.build({"type": "bare"})
 
 
 def test_plugin_typo_is_a_config_error_with_suggestion(with_plugin):
@@ -75,7 +104,7 @@ def test_tp_list_shows_builtins_and_plugin_in_a_subprocess(plugin_site, tmp_path
     assert done.returncode == 0, done.stderr
     rows = {row["name"]: row for row in json.loads(done.stdout)}
     assert rows["fixture_bev_net"]["plugin"] and rows["fixture_bev_net"]["source"] == "tp-fixture-plugin"
-    assert not rows["pointpillars"]["plugin"] and rows["pointpillars"]["presets"] == ["tiny", "zod-120m"]
+    assert not rows["pointpillars"]["plugin"] and rows["pointpillars"]["presets"] == ["lite-120m", "tiny", "zod-120m"]
     text = subprocess.run([str(tp), "list"], capture_output=True, text=True, env=env, timeout=300).stdout
     assert "fixture_bev_net" in text and "plugin from tp-fixture-plugin 1.2.3" in text
 

@@ -28,6 +28,7 @@ def _one_torch_thread() -> Iterator[None]:
 def exported(tmp_path_factory: pytest.TempPathFactory) -> Callable[[str], tuple[torch.nn.Module, Path]]:
     """exported(name) -> (the model in eval mode, its export directory) for the tiny preset, seed 0."""
     from tp_plugin.export import export
+    from tp_plugin.models.weights import load_weights, save_weights
 
     root = tmp_path_factory.getbasetemp() / "tp-exports"
     cache: dict[str, tuple[torch.nn.Module, Path]] = {}
@@ -38,16 +39,16 @@ def exported(tmp_path_factory: pytest.TempPathFactory) -> Callable[[str], tuple[
         load_builtins()
         torch.manual_seed(0)
         model = spread_weights(MODELS.build(MODELS.preset_config(name, "tiny")).eval())
-        folder, weights = root / name, root / f"{name}.pt"
+        folder, weights = root / name, root / f"{name}.safetensors"
         before = torch.get_num_threads()
         torch.set_num_threads(1)
         try:
             if (folder / "manifest.json").is_file() and weights.is_file():
-                model.load_state_dict(torch.load(weights, weights_only=True))
+                load_weights(model, weights)
             else:
                 root.mkdir(exist_ok=True)
                 export(model, folder, preset="tiny")
-                torch.save(model.state_dict(), weights)
+                save_weights(model, weights)
         finally:
             torch.set_num_threads(before)
         cache[name] = (model, folder)
@@ -82,12 +83,12 @@ def spread_weights(model: torch.nn.Module, seed: int = 1) -> torch.nn.Module:
                 if "head" in name and module.out_channels == 4 and module.bias is not None:
                     module.bias.copy_(torch.tensor([1.5, 0.0, 0.0, 0.0]))  # background + 3 classes
         # calibrate the class logits to a spread of about 2 on a typical input
-        from tp_plugin.export.graphs import DenseGraph, example_inputs
+        from tp_plugin.export.graphs import DenseGraph, example_inputs, is_recurrent
 
         cls = next(m for n, m in model.named_modules() if "head" in n and isinstance(m, torch.nn.Conv2d)
                    and m.out_channels == 4)
         _, dense_args = example_inputs(model, seed=seed)
-        logits = DenseGraph(model.dense, getattr(model, "recurrent", False)).eval()(*dense_args)[0]
+        logits = DenseGraph(model.dense, is_recurrent(model)).eval()(*dense_args)[0]
         cls.weight.mul_(2.0 / float(logits.std(dim=(0, 2, 3)).mean().clamp(min=1e-6)))
     return model
 

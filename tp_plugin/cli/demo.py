@@ -21,7 +21,7 @@ from .errors import CLIError
 MODEL = "timepillars"
 PRESET = "tiny"
 TARGET = "orin-dla-trt10"
-CHECKPOINT = Path(__file__).resolve().parents[1] / "assets" / "timepillars_tiny.pt"
+CHECKPOINT = Path(__file__).resolve().parents[1] / "assets" / "timepillars_tiny.safetensors"
 OUTPUTS = ("export", "bev.png", "predictions.jsonl", "ground_truth.jsonl", "lint_dense.txt", "summary.json",
            "summary.md")
 

@@ -31,15 +31,19 @@ def register(sub: Any) -> None:
     model = p.add_argument_group("model inference")
     model.add_argument("--model", metavar="NAME", help="registered model (see `tp list`)")
     model.add_argument("--preset", metavar="NAME", help="model preset, e.g. tiny or zod-120m")
-    model.add_argument("--checkpoint", type=Path, metavar="FILE", help="weights saved with torch.save")
+    model.add_argument("--checkpoint", type=Path, metavar="FILE",
+                       help="weights to load (.safetensors from tp train or save_weights)")
     model.add_argument("--data", metavar="NAME", help="registered dataset, e.g. synthetic")
     model.add_argument("--data-preset", metavar="NAME", help="dataset preset, e.g. fast for synthetic")
     model.add_argument("--split", default="val", help="dataset split (default val)")
     model.add_argument("--frames", type=int, default=32, metavar="N", help="frames to evaluate (default 32)")
     model.add_argument("--batch-size", type=int, default=1, metavar="B")
     model.add_argument("--device", default="cpu", help="torch device (default cpu)")
-    model.add_argument("--score-threshold", type=float, nargs="+", default=[0.3], metavar="S",
-                       help="one value, or one per class (Vehicle VulnerableVehicle Pedestrian)")
+    model.add_argument("--score-threshold", type=float, nargs="+", default=[0.05], metavar="S",
+                       help="score floor of the detections scored: one value, or one per class (Vehicle "
+                            "VulnerableVehicle Pedestrian); default 0.05, low because AP integrates over scores")
+    model.add_argument("--past-scans", type=int, default=10, metavar="K",
+                       help="past scans a recurrent model (TimePillars) streams before each keyframe (default 10)")
     model.add_argument("--iou-threshold", type=float, default=0.2, metavar="T", help="NMS BEV IoU (default 0.2)")
     model.add_argument("--max-candidates", type=int, default=4096, metavar="K",
                        help="best-scoring cells per frame kept for NMS (default 4096)")
@@ -102,8 +106,9 @@ def _read_files(args: argparse.Namespace) -> tuple[dict, dict]:
 def _run_model(args: argparse.Namespace) -> tuple[dict, dict]:
     import torch  # heavy: only for the model mode
 
-    from tp_plugin.eval.inference import CheckpointError, load_checkpoint, predict_frames, supports_inference
+    from tp_plugin.eval.inference import predict_frames, supports_inference
     from tp_plugin.eval.jsonl import write_boxes_jsonl
+    from tp_plugin.models.weights import CheckpointError, load_weights
     from tp_plugin.postprocess.pipeline import PostprocessConfig
 
     clash = [f"--{a}" for a in FILE_ARGS if getattr(args, a) is not None]
@@ -114,6 +119,8 @@ def _run_model(args: argparse.Namespace) -> tuple[dict, dict]:
         raise CLIError(f"model evaluation needs --model, --checkpoint and --data (missing {', '.join(missing)})")
     if args.frames < 1 or args.batch_size < 1:
         raise CLIError(f"--frames and --batch-size must be >= 1, got {args.frames} and {args.batch_size}")
+    if args.past_scans < 0:
+        raise CLIError(f"--past-scans must be >= 0, got {args.past_scans}")
     try:
         post = PostprocessConfig(score_threshold=tuple(args.score_threshold) if len(args.score_threshold) > 1
                                  else args.score_threshold[0], iou_threshold=args.iou_threshold,
@@ -129,17 +136,17 @@ def _run_model(args: argparse.Namespace) -> tuple[dict, dict]:
 
     model = _build_model(args)
     if not supports_inference(model):
-        raise CLIError(f"model {args.model!r} has no prepare()/head_grid (not a pillar detector): "
-                       "tp eval cannot run it")
+        raise CLIError(f"model {args.model!r} does not implement the detector contract: tp eval cannot run it")
     try:
-        load_checkpoint(model, args.checkpoint)
+        load_weights(model, args.checkpoint)
     except CheckpointError as exc:
         raise CLIError(str(exc)) from None
     dataset = _build_dataset(args, model)
     count = min(args.frames, len(dataset))
     print(f"running {args.model}{'/' + args.preset if args.preset else ''} on {count} {args.data} "
           f"{args.split} frame(s) ...", file=sys.stderr)
-    gt, pred = predict_frames(model, (dataset[i] for i in range(count)), post, args.batch_size, device)
+    gt, pred = predict_frames(model, (dataset[i] for i in range(count)), post, args.batch_size, device,
+                              past_scans=args.past_scans)
     for target, boxes in ((args.save_gt, gt), (args.save_pred, pred)):
         if target is not None:
             write_boxes_jsonl(target, boxes)
@@ -154,10 +161,26 @@ def _build_model(args: argparse.Namespace) -> Any:
     registries.load_builtins()
     try:
         reg = registries.MODELS
+        saved = None if args.preset else checkpoint_model_config(args.checkpoint, args.model)
+        if saved is not None:
+            return reg.build(saved)
         cfg = reg.preset_config(args.model, args.preset) if args.preset else reg.default_config(args.model)
         return reg.build(cfg)
     except (RegistryError, ConfigError) as exc:
         raise CLIError(_first_error(exc)) from None
+
+
+def checkpoint_model_config(path: Path | None, model: str) -> dict | None:
+    """The model config a tp-plugin .safetensors file carries, when it is one for `model` (else None)."""
+    if path is None:
+        return None
+    from tp_plugin.models.weights import CheckpointError, read_weights
+
+    try:
+        saved = read_weights(path).config
+    except CheckpointError:
+        return None  # the load reports it with its own message
+    return saved if isinstance(saved, dict) and saved.get("type") == model else None
 
 
 def _build_dataset(args: argparse.Namespace, model: Any) -> Any:

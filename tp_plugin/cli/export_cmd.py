@@ -22,7 +22,8 @@ def register(sub: Any) -> None:
     src = p.add_mutually_exclusive_group()
     src.add_argument("--preset", default=None, help="a named preset, e.g. tiny or zod-120m")
     src.add_argument("--config", default=None, metavar="FILE", help="JSON config of the model ({'type': MODEL, ...})")
-    p.add_argument("--checkpoint", default=None, metavar="FILE", help="weights to load (a torch state dict file)")
+    p.add_argument("--checkpoint", default=None, metavar="FILE",
+                   help="weights to load (.safetensors from tp train or save_weights)")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory (written only on a pass)")
     p.add_argument("--target", default=None, help="lint target of dense.onnx (default orin-dla-trt10)")
     p.add_argument("--allow-gpu-fallback", action="store_true",
@@ -51,39 +52,14 @@ def model_config(name: str, preset: str | None, config_file: str | None) -> dict
     return cfg
 
 
-def load_checkpoint(model: Any, path: str) -> None:
-    """Load a state dict (or {"model"|"state_dict": state dict, ...}) into model; CLIError on mismatch."""
-    import torch
+def load_checkpoint(model: Any, path: str | Path) -> None:
+    """Load a .safetensors weights file strictly into model (load_weights); CLIError on any problem."""
+    from tp_plugin.models.weights import CheckpointError, load_weights
 
-    file = Path(path)
-    if not file.is_file():
-        raise CLIError(f"{path}: no such checkpoint file")
     try:
-        data = torch.load(file, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises pickle, zip and runtime errors for bad files
-        raise CLIError(f"{path}: not a torch checkpoint ({type(exc).__name__})") from None
-    if isinstance(data, dict):
-        for key in ("model", "state_dict", "model_state"):
-            if isinstance(data.get(key), dict):
-                data = data[key]
-                break
-    if not isinstance(data, dict) or not all(isinstance(v, torch.Tensor) for v in data.values()):
-        raise CLIError(f"{path}: holds no state dict of tensors")
-    expected = model.state_dict()
-    missing = [k for k in expected if k not in data]
-    extra = [k for k in data if k not in expected]
-    if missing or extra:
-        raise CLIError(f"{path}: does not fit the model ({len(missing)} missing keys, e.g. "
-                       f"{missing[:1]}; {len(extra)} unexpected, e.g. {extra[:1]})")
-    wrong = [k for k, v in data.items() if tuple(v.shape) != tuple(expected[k].shape)]
-    if wrong:
-        k = wrong[0]
-        raise CLIError(f"{path}: does not fit the model ({len(wrong)} tensors of the wrong shape, e.g. {k} "
-                       f"{tuple(data[k].shape)} instead of {tuple(expected[k].shape)})")
-    bad = [k for k, v in data.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
-    if bad:
-        raise CLIError(f"{path}: {len(bad)} tensors hold NaN or inf, e.g. {bad[0]}")
-    model.load_state_dict(data, strict=True)
+        load_weights(model, path)
+    except CheckpointError as exc:
+        raise CLIError(str(exc)) from None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -106,7 +82,10 @@ def run(args: argparse.Namespace) -> int:
     except DestinationError as exc:
         raise CLIError(f"--out: {exc}") from None
     _check_target(target)
-    model = registries.MODELS.build(model_config(args.model, args.preset, args.config))
+    from .eval_cmd import checkpoint_model_config
+
+    saved = None if args.preset or args.config else checkpoint_model_config(args.checkpoint, args.model)
+    model = registries.MODELS.build(saved if saved is not None else model_config(args.model, args.preset, args.config))
     if args.checkpoint:
         load_checkpoint(model, args.checkpoint)
     try:

@@ -64,13 +64,13 @@ def runtime_spec(model: nn.Module) -> dict[str, Any]:
     aggregated into one encoder input (multi-frame models, with a time-lag column).
     """
     recurrent = is_recurrent(model)
-    window = recurrent and bool(getattr(model, "preprocessing", False))
+    window = model.state_kind == "window"
     spec: dict[str, Any] = {
         "grid": grid_dict(model.grid),
         "head_grid": grid_dict(model.head_grid),
         "n_points": int(model.n_points),
         "point_dims": int(model.point_dims),
-        "input_scans": 1 if recurrent else int(getattr(model, "num_scans", 1)),
+        "input_scans": 1 if recurrent else int(model.num_scans),
         "time_lag": int(model.point_dims) == 5,
         "recurrent": recurrent,
         "state": "window" if window else ("hidden" if recurrent else "none"),

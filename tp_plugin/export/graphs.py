@@ -70,8 +70,10 @@ class GraphSpec:
 
 
 def is_recurrent(model: nn.Module) -> bool:
-    """Whether the detector's dense part carries a hidden state (h_prev in, h_new out)."""
-    return bool(getattr(model, "recurrent", False))
+    """Whether the detector's dense part carries a hidden state (h_prev in, h_new out): state_kind != "none"."""
+    from tp_plugin.models.protocol import is_recurrent as has_state
+
+    return has_state(model)
 
 
 def _dtype_name(t: torch.Tensor) -> str:

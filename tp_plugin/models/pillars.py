@@ -19,7 +19,7 @@ cap on points per pillar and none on pillars.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 import numpy as np
 import torch
@@ -29,6 +29,9 @@ from tp_plugin.data.types import BevGrid
 
 BASE_POINT_COLUMNS = ("x", "y", "z", "intensity")
 """The first four point columns every model takes; multi-frame models append a time-lag column."""
+
+SubsampleMode = Literal["random", "range_aware"]
+"""How a cloud above N_t is thinned: uniformly, or near points first (see `range_aware_keep`)."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -60,21 +63,59 @@ def filter_points(points: np.ndarray, grid: BevGrid) -> np.ndarray:
     return points[in_range_mask(points, grid)]
 
 
+def range_aware_keep(points: np.ndarray, n_points: int, rng: np.random.Generator) -> np.ndarray:
+    """Sorted indices of `n_points` of the points, thinning near points first.
+
+    A spinning LiDAR's density falls as 1/r^2, so near objects hold thousands of points and far ones a
+    handful. Each point is kept with probability w = min(1, (r / r0)^2), r its BEV range and r0 chosen
+    so the probabilities sum to n_points: points beyond r0 are all kept, nearer ones are thinned to a
+    roughly even density. Drawn by systematic sampling over a random order (each point's inclusion
+    probability is exactly its w), then trimmed or topped up at random to exactly n_points.
+    """
+    r2 = np.square(points[:, 0].astype(np.float64)) + np.square(points[:, 1].astype(np.float64))
+    r2 = np.maximum(r2, 1e-6)
+    lo, hi = 0.0, float(r2.max())  # search r0^2: sum(min(1, r2 / r0^2)) decreases in r0^2
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        if np.minimum(1.0, r2 / max(mid, 1e-12)).sum() > n_points:
+            lo = mid
+        else:
+            hi = mid
+    w = np.minimum(1.0, r2 / max(hi, 1e-12))
+    order = rng.permutation(len(points))
+    marks = np.floor(np.concatenate([[0.0], np.cumsum(w[order])]) + rng.random())
+    chosen = order[np.diff(marks) > 0]  # w <= 1: each point at most once
+    if len(chosen) > n_points:
+        chosen = rng.choice(chosen, n_points, replace=False)
+    elif len(chosen) < n_points:
+        rest = np.setdiff1d(np.arange(len(points)), chosen, assume_unique=False)
+        chosen = np.concatenate([chosen, rng.choice(rest, n_points - len(chosen), replace=False)])
+    return np.sort(chosen)
+
+
 def match_point_count(
     points: np.ndarray,
     n_points: int,
     training: bool = False,
     rng: np.random.Generator | None = None,
+    mode: SubsampleMode = "random",
 ) -> tuple[np.ndarray, np.ndarray]:
     """Exactly `n_points` rows and a bool validity mask.
 
-    More points than N_t: a random subset without replacement in training (from `rng`), an even
-    stride over the cloud in evaluation (deterministic, and spatially uniform for ordered scans).
-    Fewer: the points, then zero rows with mask False.
+    More points than N_t: `random` keeps a random subset without replacement in training (from
+    `rng`) and an even stride over the cloud in evaluation (deterministic, and spatially uniform for
+    ordered scans); `range_aware` thins near points first (`range_aware_keep`; in evaluation with a
+    fixed seed, so it stays deterministic). Fewer: the points, then zero rows with mask False.
     """
     if n_points <= 0:
         raise ValueError(f"n_points must be positive, got {n_points}")
+    if mode not in ("random", "range_aware"):
+        raise ValueError(f"subsample mode must be 'random' or 'range_aware', got {mode!r}")
     n = len(points)
+    if n > n_points and mode == "range_aware":
+        gen = (rng if rng is not None else np.random.default_rng()) if training else np.random.default_rng(0)
+        keep = range_aware_keep(points, n_points, gen)
+        return np.ascontiguousarray(points[keep], dtype=np.float32), np.ones(n_points, dtype=bool)
     if n > n_points:
         if training:
             rng = np.random.default_rng() if rng is None else rng
@@ -96,13 +137,15 @@ def prepare_points(
     point_dims: int = 4,
     training: bool = False,
     rng: np.random.Generator | None = None,
+    mode: SubsampleMode = "random",
 ) -> tuple[np.ndarray, np.ndarray]:
     """Raw cloud (N, >=point_dims) -> (points (n_points, point_dims) float32, mask (n_points,) bool).
 
-    Range and finiteness filter, then N_t matching. Columns beyond `point_dims` are dropped.
+    Range and finiteness filter, then N_t matching (`mode`, see match_point_count). Columns beyond
+    `point_dims` are dropped.
     """
     cloud = check_cloud(points, point_dims)
-    return match_point_count(filter_points(cloud, grid), n_points, training, rng)
+    return match_point_count(filter_points(cloud, grid), n_points, training, rng, mode)
 
 
 def collate(samples: Sequence[tuple[np.ndarray, np.ndarray]]) -> tuple[torch.Tensor, torch.Tensor]:

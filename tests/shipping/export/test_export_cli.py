@@ -11,6 +11,7 @@ import pytest
 
 from tp_plugin.cli.main import main
 from tp_plugin.export import read_manifest
+from tp_plugin.models.weights import save_weights
 from tp_plugin.registries import MODELS, load_builtins
 
 TP = Path(sys.executable).parent / "tp"
@@ -26,8 +27,7 @@ def test_export_writes_the_directory_and_says_so(tmp_path, capsys):
     load_builtins()
     torch.manual_seed(5)
     trained = MODELS.build(MODELS.preset_config("pointpillars", "tiny")).eval()
-    checkpoint = tmp_path / "weights.pt"
-    torch.save({"model": trained.state_dict(), "epoch": 3}, checkpoint)
+    checkpoint = save_weights(trained, tmp_path / "weights.safetensors")
     out = tmp_path / "pp"
     assert main(["export", "pointpillars", "--preset", "tiny", "--checkpoint", str(checkpoint),
                  "--out", str(out)]) == 0
@@ -38,7 +38,7 @@ def test_export_writes_the_directory_and_says_so(tmp_path, capsys):
     assert "lint dense.onnx for orin-dla-trt10: pass (0 errors" in printed
     manifest = read_manifest(out)
     assert manifest["config"] == MODELS.preset_config("pointpillars", "tiny") and manifest["preset"] == "tiny"
-    assert manifest["checkpoint"] == {"file": "weights.pt",
+    assert manifest["checkpoint"] == {"file": "weights.safetensors",
                                       "sha256": hashlib.sha256(checkpoint.read_bytes()).hexdigest()}
     assert sorted(p.name for p in out.iterdir()) == ["dense.onnx", "encoder.onnx", "manifest.json"]
     bev = np.random.default_rng(0).random((1, 16, 128, 128), dtype=np.float32)
@@ -91,8 +91,8 @@ def _config_file(tmp_path: Path, cfg: object, name: str = "cfg.json") -> str:
         (["export", "pointpillars", "--config", "{badjson}", "--out", "{out}"], "not valid JSON"),
         (["export", "pointpillars", "--config", "{other}", "--out", "{out}"], "is for model 'mf_pointpillars'"),
         (["export", "pointpillars", "--config", "{typo}", "--out", "{out}"], "n_pionts"),
-        (["export", "pointpillars", "--checkpoint", "{missing}", "--out", "{out}"], "no such checkpoint"),
-        (["export", "pointpillars", "--checkpoint", "{badjson}", "--out", "{out}"], "not a torch checkpoint"),
+        (["export", "pointpillars", "--checkpoint", "{missing}", "--out", "{out}"], "does not exist"),
+        (["export", "pointpillars", "--checkpoint", "{badjson}", "--out", "{out}"], "not a safetensors file"),
         (["export", "pointpillars", "--out", "{file}"], "not a directory"),
         (["export", "pointpillars", "--out", "{foreign}"], "refusing to overwrite"),
     ],
@@ -117,9 +117,10 @@ def test_bad_input_is_one_line_and_exit_2(argv, message, tmp_path, capsys):
 
 def test_mismatched_checkpoint_is_refused(tmp_path, capsys):
     import torch
+    from safetensors.torch import save_file
 
-    path = tmp_path / "w.pt"
-    torch.save({"model": {"encoder.linear.weight": torch.zeros(3)}}, path)  # one key of the wrong shape
+    path = tmp_path / "w.safetensors"
+    save_file({"encoder.linear.weight": torch.zeros(3)}, str(path))  # one key of the wrong shape
     assert main(["export", "pointpillars", "--preset", "tiny", "--checkpoint", str(path),
                  "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
@@ -128,10 +129,10 @@ def test_mismatched_checkpoint_is_refused(tmp_path, capsys):
     model = MODELS.build(MODELS.preset_config("pointpillars", "tiny"))
     state = model.state_dict()
     state["encoder.linear.weight"] = torch.zeros(3)
-    torch.save(state, path)
+    save_file(state, str(path))
     assert main(["export", "pointpillars", "--preset", "tiny", "--checkpoint", str(path),
                  "--out", str(tmp_path / "o")]) == 2
-    assert "wrong shape, e.g. encoder.linear.weight (3,)" in capsys.readouterr().err
+    assert "wrong shape, e.g. encoder.linear.weight [3] in the file" in capsys.readouterr().err
 
 
 def test_preset_and_config_are_exclusive(tmp_path):
@@ -150,10 +151,11 @@ def test_unwritable_out_and_non_finite_checkpoint_are_exit_2(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert err.startswith("tp export: error:") and len(err.splitlines()) == 1 and "cannot be written" in err
     load_builtins()
-    state = MODELS.build(MODELS.preset_config("pointpillars", "tiny")).state_dict()
-    state["encoder.linear.weight"] = torch.full_like(state["encoder.linear.weight"], float("nan"))
-    torch.save(state, tmp_path / "nan.pt")
-    assert main(["export", "pointpillars", "--preset", "tiny", "--checkpoint", str(tmp_path / "nan.pt"),
+    model = MODELS.build(MODELS.preset_config("pointpillars", "tiny"))
+    with torch.no_grad():
+        model.encoder.linear.weight.fill_(float("nan"))
+    save_weights(model, tmp_path / "nan.safetensors")
+    assert main(["export", "pointpillars", "--preset", "tiny", "--checkpoint", str(tmp_path / "nan.safetensors"),
                  "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err.strip()
     assert "NaN or inf, e.g. encoder.linear.weight" in err and len(err.splitlines()) == 1

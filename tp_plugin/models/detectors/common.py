@@ -26,7 +26,8 @@ from ..backbone import PointPillarsBackbone
 from ..encoder import PillarFeatureEncoder
 from ..head import AnchorFreeHead, HeadOutput
 from ..inputs import frame_points
-from ..pillars import collate, prepare_points
+from ..pillars import SubsampleMode, collate, prepare_points
+from ..protocol import FrameBatch, StateKind, TrainOutput
 
 
 class DenseDetector(nn.Module):
@@ -78,11 +79,8 @@ class PillarDetector(PillarGeometry, nn.Module):
     (`head_grid`: the pillar grid downsampled by the backbone stride).
     """
 
-    recurrent: bool = False
-    """Single-pass: dense(bev) -> HeadOutput, no state (TimePillars sets True)."""
-
     def __init__(self, encoder: PillarFeatureEncoder, backbone: PointPillarsBackbone, head: AnchorFreeHead,
-                 n_points: int = 200_000, num_scans: int = 1) -> None:
+                 n_points: int = 200_000, num_scans: int = 1, subsample: SubsampleMode = "random") -> None:
         super().__init__()
         check_encoder_backbone(encoder, backbone)
         if n_points < 1:
@@ -93,6 +91,7 @@ class PillarDetector(PillarGeometry, nn.Module):
         self.dense = DenseDetector(backbone, head)
         self.n_points = n_points
         self.num_scans = num_scans
+        self.subsample: SubsampleMode = subsample
 
     @property
     def point_dims(self) -> int:
@@ -103,19 +102,51 @@ class PillarDetector(PillarGeometry, nn.Module):
         """Whether the input points carry a fifth, time-lag column."""
         return self.point_dims == 5
 
+    @property
+    def state_kind(self) -> StateKind:
+        """Single-pass: no state between scans."""
+        return "none"
+
     def forward(self, points: torch.Tensor, mask: torch.Tensor) -> HeadOutput:
         return self.dense(self.encoder(points, mask))
 
-    def frame_points(self, frame: Frame) -> np.ndarray:
-        """The raw (unfiltered) input cloud of one frame, (N, point_dims) float32."""
-        return frame_points(frame, self.num_scans, self.time_lag)
+    def forward_train(self, inputs: FrameBatch, state: None = None, grad_steps: int | None = None) -> TrainOutput:
+        """TrainOutput with the one HeadOutput of the batch (state and grad_steps do not apply)."""
+        if not isinstance(inputs, FrameBatch):
+            raise ValueError(f"{type(self).__name__}.forward_train takes a FrameBatch (from prepare), got "
+                             f"{type(inputs).__name__}")
+        if state is not None:
+            raise ValueError(f"{type(self).__name__} is single-pass and takes no state")
+        return TrainOutput((self(inputs.points, inputs.mask),))
 
-    def prepare(self, frames: Sequence[Frame], training: bool = False,
-                rng: np.random.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Frames -> batched (points (B, N_t, D), mask (B, N_t)): aggregate, filter, match N_t, collate."""
-        samples = [prepare_points(self.frame_points(f), self.grid, self.n_points, self.point_dims, training, rng)
-                   for f in frames]
-        return collate(samples)
+    def step(self, points: torch.Tensor, mask: torch.Tensor, transform6: torch.Tensor | np.ndarray | None = None,
+             state: None = None) -> tuple[HeadOutput, None]:
+        """One frame's input cloud (already aggregated for multi-scan models): (head maps, None)."""
+        return self(points, mask), None
+
+    def zero_state(self, batch: int) -> None:
+        """Stateless: None."""
+        return None
+
+    def aux_loss(self, output: TrainOutput) -> torch.Tensor:
+        """No auxiliary task: 0."""
+        return torch.zeros((), device=output.heads[0].cls_logits.device)
+
+    def frame_points(self, frame: Frame, num_scans: int | None = None) -> np.ndarray:
+        """The raw (unfiltered) input cloud of one frame, (N, point_dims) float32."""
+        return frame_points(frame, self.num_scans if num_scans is None else num_scans, self.time_lag)
+
+    def prepare(self, frames: Sequence[Frame], training: bool = False, rng: np.random.Generator | None = None,
+                num_scans: int | None = None) -> FrameBatch:
+        """Frames -> FrameBatch(points (B, N_t, D), mask (B, N_t)): aggregate, filter, match N_t, collate.
+
+        num_scans overrides how many scans a multi-scan model aggregates (default: its own).
+        """
+        if not frames:
+            raise ValueError("prepare needs at least one frame")
+        samples = [prepare_points(self.frame_points(f, num_scans), self.grid, self.n_points, self.point_dims,
+                                  training, rng, self.subsample) for f in frames]
+        return FrameBatch(*collate(samples))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -129,6 +160,8 @@ class PillarDetectorConfig(ConfigModel):
     """
 
     n_points: int = Field(200_000, ge=1, description="N_t: points per sample after matching")
+    subsample: SubsampleMode = Field("random", description="how a cloud above N_t is thinned: 'random' "
+                                     "(uniform) or 'range_aware' (near points first, far objects keep theirs)")
     encoder: Component[ENCODERS] = {"type": "dynamic_pillars"}
     backbone: Component[BACKBONES] = {"type": "pointpillars_backbone"}
     head: Component[HEADS] = {"type": "anchor_free_head"}
@@ -179,5 +212,9 @@ def channel_preset(channels: int, **extra: Any) -> dict[str, Any]:
     }
 
 
+LITE_120M_GRID = {"x_range": [0.0, 120.0], "y_range": [-40.0, 40.0], "z_range": [-3.0, 5.0], "cell_size": 0.4}
+LITE_120M_STRIDES = {"layer_strides": [2, 2, 1], "upsample_strides": [1, 2, 2]}
+"""`lite-120m`: the paper's range on 0.4 m pillars (300 x 200); total stride 4 divides the grid, head on 0.8 m."""
+LITE_120M_CHANNELS = 16
 ZOD_120M_GRID = {"x_range": [0.0, 120.0], "y_range": [-40.0, 40.0], "z_range": [-3.0, 5.0], "cell_size": 0.2}
 TINY_GRID = {"x_range": [0.0, 25.6], "y_range": [-12.8, 12.8], "z_range": [-3.0, 5.0], "cell_size": 0.2}

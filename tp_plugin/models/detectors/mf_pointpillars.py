@@ -14,7 +14,11 @@ from tp_plugin.registries import ENCODERS, MODELS
 from ..backbone import PointPillarsBackbone
 from ..encoder import PillarFeatureEncoder
 from ..head import AnchorFreeHead
+from ..pillars import SubsampleMode
 from .common import (
+    LITE_120M_CHANNELS,
+    LITE_120M_GRID,
+    LITE_120M_STRIDES,
     TINY_GRID,
     ZOD_120M_GRID,
     PillarDetector,
@@ -30,13 +34,13 @@ class MFPointPillars(PillarDetector):
     """`num_scans` aggregated, motion-compensated scans (x, y, z, intensity, time_lag) -> HeadOutput."""
 
     def __init__(self, encoder: PillarFeatureEncoder, backbone: PointPillarsBackbone, head: AnchorFreeHead,
-                 n_points: int = 200_000, num_scans: int = 3) -> None:
+                 n_points: int = 200_000, num_scans: int = 3, subsample: SubsampleMode = "random") -> None:
         if encoder.point_dims != 5:
             raise ValueError(f"mf_pointpillars takes 5 point columns (x, y, z, intensity, time_lag), "
                              f"the encoder expects {encoder.point_dims}")
         if num_scans < 2:
             raise ValueError(f"mf_pointpillars needs num_scans >= 2, got {num_scans}")
-        super().__init__(encoder, backbone, head, n_points, num_scans=num_scans)
+        super().__init__(encoder, backbone, head, n_points, num_scans=num_scans, subsample=subsample)
 
 
 class MFPointPillarsConfig(PillarDetectorConfig):
@@ -56,6 +60,10 @@ PRESETS = {
     "zod-120m": {"n_points": 200_000, "num_scans": 3,
                  **channel_preset(64, encoder={**ZOD_120M_GRID, "point_dims": 5})},
     "tiny": {"n_points": 16_384, "num_scans": 3, **channel_preset(16, encoder={**TINY_GRID, "point_dims": 5})},
+    # N_t covers three aggregated paper-world scans inside the range (about 229k points): docs/training.md
+    "lite-120m": {"n_points": 250_000, "num_scans": 3,
+                  **channel_preset(LITE_120M_CHANNELS, encoder={**LITE_120M_GRID, "point_dims": 5},
+                                   backbone=dict(LITE_120M_STRIDES))},
 }
 
 
@@ -63,4 +71,5 @@ PRESETS = {
                  summary="multi-frame PointPillars: 3 motion-compensated scans with a time-lag channel")
 def build_mf_pointpillars(cfg: MFPointPillarsConfig) -> MFPointPillars:
     encoder, backbone, head = build_components(cfg)
-    return MFPointPillars(encoder, backbone, head, n_points=cfg.n_points, num_scans=cfg.num_scans)
+    return MFPointPillars(encoder, backbone, head, n_points=cfg.n_points, num_scans=cfg.num_scans,
+                          subsample=cfg.subsample)

@@ -37,8 +37,9 @@ from ..encoder import PillarFeatureEncoder
 from ..head import AnchorFreeHead, HeadOutput
 from ..inputs import scan_points
 from ..memory import ConvGRU
-from ..motion import ConvMotion, check_transform6, identity_transform6, make_ego_map
-from ..pillars import collate, prepare_points
+from ..motion import ConvMotion, NoWarp, check_transform6, identity_transform6, make_ego_map
+from ..pillars import SubsampleMode, collate, prepare_points
+from ..protocol import SequenceBatch, StateKind, TrainOutput
 from .common import PillarGeometry, check_encoder_backbone
 from .timepillars_config import PRESETS, TimePillarsConfig, variant_config
 
@@ -52,22 +53,6 @@ class DenseOutput(NamedTuple):
 
     head: HeadOutput
     hidden: torch.Tensor
-
-
-class TrainOutput(NamedTuple):
-    """A sequence's head maps, plus the auxiliary logits and targets (steps 1.., `conv` motion only)."""
-
-    heads: tuple[HeadOutput, ...]
-    aux_logits: tuple[torch.Tensor, ...]
-    aux_targets: tuple[torch.Tensor, ...]
-
-
-class SequenceBatch(NamedTuple):
-    """Model inputs for a batch of sequences, oldest scan first: S tensors (B, N_t, 4), (B, N_t), (B, S, 6)."""
-
-    points: tuple[torch.Tensor, ...]
-    masks: tuple[torch.Tensor, ...]
-    transforms: torch.Tensor
 
 
 class PointWindow(NamedTuple):
@@ -131,10 +116,9 @@ class TimePillarsDense(nn.Module):
 class TimePillars(PillarGeometry, nn.Module):
     """Recurrent pillar detector. Streaming: `step`; whole sequences: `forward` / `forward_train`."""
 
-    recurrent = True
-
     def __init__(self, encoder: PillarFeatureEncoder, dense: TimePillarsDense, n_points: int = 200_000,
-                 num_scans: int = 3, aux_head: AuxOccupancyHead | None = None) -> None:
+                 num_scans: int = 3, aux_head: AuxOccupancyHead | None = None,
+                 subsample: SubsampleMode = "random") -> None:
         super().__init__()
         if encoder.point_dims != 4:
             raise ValueError(f"timepillars takes 4 point columns (x, y, z, intensity), "
@@ -145,6 +129,7 @@ class TimePillars(PillarGeometry, nn.Module):
             raise ValueError(f"n_points and num_scans must be >= 1, got {n_points} and {num_scans}")
         self.encoder, self.dense, self.aux_head = encoder, dense, aux_head
         self.n_points, self.num_scans = n_points, num_scans
+        self.subsample: SubsampleMode = subsample
         self.point_dims = 4
 
     # -- geometry --------------------------------------------------------------------------------
@@ -156,7 +141,13 @@ class TimePillars(PillarGeometry, nn.Module):
     @property
     def preprocessing(self) -> bool:
         """True for the `preprocessing` motion: the state is a window of clouds, not a feature map."""
-        return bool(getattr(self.dense.motion, "needs_point_window", False))
+        motion = self.dense.motion
+        return isinstance(motion, NoWarp) and motion.needs_point_window
+
+    @property
+    def state_kind(self) -> StateKind:
+        """"window" (past clouds) for the `preprocessing` motion, else "hidden" (the feature map)."""
+        return "window" if self.preprocessing else "hidden"
 
     def make_ego_map(self, transform6: torch.Tensor | np.ndarray | None, batch: int) -> torch.Tensor:
         """The dense graph's ego-map input for (B, 6) transforms (None: identity)."""
@@ -193,10 +184,11 @@ class TimePillars(PillarGeometry, nn.Module):
             past_m = list(state.masks)
         window_p = [*past_p, points][-self.num_scans :]
         window_m = [*past_m, mask][-self.num_scans :]
-        heads = self._run(window_p, window_m, None, with_compensated=False)[0]
+        b = points.shape[0]
+        hidden = self._recur_all(window_p, window_m, [None] * len(window_p), None, b)[0][-1]
         keep = self.num_scans - 1
         new_state = PointWindow(tuple(window_p[-keep:]) if keep else (), tuple(window_m[-keep:]) if keep else ())
-        return heads[-1], new_state
+        return self.dense.decode(hidden), new_state
 
     # -- whole sequences -----------------------------------------------------------------------------
     def forward(self, points_seq: Sequence[torch.Tensor] | torch.Tensor,
@@ -207,44 +199,109 @@ class TimePillars(PillarGeometry, nn.Module):
         points_seq: S tensors (B, N_t, 4) (or one (S, B, N_t, 4)); transforms (B, S, 6) or S tensors
         (B, 6), entry t = T(scan t-1 -> scan t), entry 0 unused; None: no motion.
         """
-        return self.forward_train(points_seq, mask_seq, transforms, with_aux=False).heads
+        points, masks = list(points_seq), list(mask_seq)
+        steps = self._transforms(transforms, len(points), points[0].shape[0] if points else 0)
+        return tuple(self._sequence(points, masks, steps, None, len(points), with_aux=False).heads)
 
     forward_sequence = forward
 
-    def forward_train(self, points_seq: Sequence[torch.Tensor] | torch.Tensor,
-                      mask_seq: Sequence[torch.Tensor] | torch.Tensor,
-                      transforms: torch.Tensor | Sequence[torch.Tensor] | None = None,
-                      with_aux: bool = True) -> TrainOutput:
-        """`forward` plus the auxiliary occupancy logits and targets of steps 1.. (conv motion only)."""
-        points, masks = list(points_seq), list(mask_seq)
-        if not points or len(points) != len(masks):
-            raise ValueError(f"need S >= 1 point tensors and as many masks, got {len(points)} and {len(masks)}")
-        b = points[0].shape[0]
-        steps = self._transforms(transforms, len(points), b)
-        if self.preprocessing:
-            if len(points) <= self.num_scans and all(t is None or torch.equal(t, identity_transform6(b))
-                                                     for t in steps[1:]):
-                # all in one frame (e.g. from `prepare`): every window is a prefix of this one run
-                return TrainOutput(tuple(self._run(points, masks, None, with_compensated=False)[0]), (), ())
-            heads, state = [], None
-            for t in range(len(points)):
-                head, state = self._step_window(points[t], masks[t], steps[t], state)
-                heads.append(head)
-            return TrainOutput(tuple(heads), (), ())
-        heads, compensated = self._run(points, masks, steps, with_compensated=with_aux and self.aux_head is not None)
-        if not compensated:
-            return TrainOutput(tuple(heads), (), ())
-        logits = tuple(self.aux_head(c) for c in compensated)
-        targets = tuple(previous_occupancy_target(points[t - 1], masks[t - 1],
-                                                  identity_transform6(b) if steps[t] is None else steps[t],
-                                                  self.grid, self.memory_grid) for t in range(1, len(points)))
-        return TrainOutput(tuple(heads), logits, targets)
+    def forward_train(self, inputs: SequenceBatch, state: torch.Tensor | None = None,
+                      grad_steps: int | None = None, with_aux: bool = True) -> TrainOutput:
+        """The training forward of the paper's cycle (section 4.2) over one SequenceBatch (oldest first).
+
+        state: the hidden map before the first scan (None: a reset); with a state, transforms[:, 0] is
+        T(scan before the sequence -> scan 0). grad_steps m: only the last m scans run with gradients
+        and return head maps; the first S - m run under no_grad (the warm-up), so memory does not grow
+        with S. None: all S with gradients (full backprop through time). Aux logits and targets (conv
+        motion) come for every gradient scan that has a previous scan in the sequence.
+        """
+        if not isinstance(inputs, SequenceBatch):
+            raise ValueError(f"timepillars.forward_train takes a SequenceBatch (from prepare), got "
+                             f"{type(inputs).__name__}")
+        points, masks = list(inputs.points), list(inputs.masks)
+        b = points[0].shape[0] if points else 0
+        steps = self._transforms(inputs.transforms, len(points), b)
+        m = len(points) if grad_steps is None else grad_steps
+        if not m >= 1:
+            raise ValueError(f"grad_steps must be >= 1 (or None for all scans), got {grad_steps}")
+        if state is not None and self.preprocessing:
+            raise ValueError("the preprocessing variant carries no feature state; pass state=None")
+        return self._sequence(points, masks, steps, state, min(m, len(points)), with_aux)
 
     def aux_loss(self, output: TrainOutput) -> torch.Tensor:
         """The auxiliary loss of a `forward_train` output (0 when there is none)."""
         if not output.aux_logits:
             return torch.zeros((), device=output.heads[0].cls_logits.device)
         return aux_occupancy_loss(output.aux_logits, output.aux_targets)
+
+    def _sequence(self, points: list[torch.Tensor], masks: list[torch.Tensor], steps: list[torch.Tensor | None],
+                  state: torch.Tensor | None, grad_steps: int, with_aux: bool) -> TrainOutput:
+        """Warm-up (no_grad) over the first S - grad_steps scans, then the gradient scans."""
+        if not points or len(points) != len(masks):
+            raise ValueError(f"need S >= 1 point tensors and as many masks, got {len(points)} and {len(masks)}")
+        if state is not None and not isinstance(state, torch.Tensor):
+            raise ValueError(f"state must be None or the hidden map tensor, got {type(state).__name__}")
+        b = points[0].shape[0]
+        if self.preprocessing and not self._one_frame(points, steps, b):
+            return self._window_sequence(points, masks, steps, grad_steps)
+        warm = len(points) - grad_steps
+        if warm:
+            with torch.no_grad():  # one scan at a time: the warm-up's peak memory is one pass, whatever k
+                for t in range(warm):
+                    state = self._recur_all(points[t:t + 1], masks[t:t + 1], steps[t:t + 1], state, b)[0][-1]
+        aux = with_aux and self.aux_head is not None
+        hiddens, compensated = self._recur_all(points[warm:], masks[warm:], steps[warm:], state, b, aux)
+        decoded = self.dense.decode(torch.cat(hiddens))
+        heads = tuple(HeadOutput(c, x) for c, x in zip(decoded.cls_logits.split(b), decoded.box.split(b),
+                                                       strict=True))
+        logits, targets = [], []
+        for j, comp in compensated:
+            t = warm + j
+            if t == 0:  # compensated from a given state: no previous scan here to supervise it
+                continue
+            logits.append(self.aux_head(comp))
+            targets.append(previous_occupancy_target(points[t - 1], masks[t - 1],
+                                                     identity_transform6(b) if steps[t] is None else steps[t],
+                                                     self.grid, self.memory_grid))
+        return TrainOutput(heads, tuple(logits), tuple(targets), hiddens[-1])
+
+    def _one_frame(self, points: list[torch.Tensor], steps: list[torch.Tensor | None], b: int) -> bool:
+        """Whether a preprocessing sequence is one window already in the key frame (as `prepare` gives it)."""
+        return len(points) <= self.num_scans and all(t is None or torch.equal(t, identity_transform6(b))
+                                                     for t in steps[1:])
+
+    def _window_sequence(self, points: list[torch.Tensor], masks: list[torch.Tensor],
+                         steps: list[torch.Tensor | None], grad_steps: int) -> TrainOutput:
+        """The preprocessing variant over a stream of scans each in its own frame: one window per scan."""
+        heads, state = [], None
+        warm = len(points) - grad_steps
+        for t in range(len(points)):
+            with torch.set_grad_enabled(torch.is_grad_enabled() and t >= warm):
+                head, state = self._step_window(points[t], masks[t], steps[t], state)
+            if t >= warm:
+                heads.append(head)
+        return TrainOutput(tuple(heads), (), (), None)
+
+    def _recur_all(self, points: list[torch.Tensor], masks: list[torch.Tensor], steps: list[torch.Tensor | None],
+                   state: torch.Tensor | None, b: int, with_compensated: bool = False
+                   ) -> tuple[list[torch.Tensor], list[tuple[int, torch.Tensor]]]:
+        """Encoder and pre-memory features batched over the scans, then the recurrence from `state`.
+
+        Returns the hidden map after every scan and, if asked, (index, compensated previous state) for
+        every scan that had a previous state.
+        """
+        dense = self.dense
+        bev = self.encoder(torch.cat(points), torch.cat(masks))
+        xs = dense.features(bev).split(b)
+        hidden, hiddens, compensated = state, [], []
+        for t in range(len(points)):
+            ego = self.make_ego_map(None if hidden is None else steps[t], b).to(bev.device)
+            had_state = hidden is not None
+            hidden, comp = dense.recur(xs[t], hidden, ego)
+            hiddens.append(hidden)
+            if with_compensated and had_state:
+                compensated.append((t, comp))
+        return hiddens, compensated
 
     def _transforms(self, transforms: torch.Tensor | Sequence[torch.Tensor] | None, steps: int,
                     batch: int) -> list[torch.Tensor | None]:
@@ -259,24 +316,6 @@ class TimePillars(PillarGeometry, nn.Module):
         if len(items) != steps:
             raise ValueError(f"need one (B, 6) transform per scan ({steps}), got {len(items)}")
         return [None if i is None else check_transform6(i, batch) for i in items]
-
-    def _run(self, points: list[torch.Tensor], masks: list[torch.Tensor], steps: list[torch.Tensor | None] | None,
-             with_compensated: bool) -> tuple[list[HeadOutput], list[torch.Tensor]]:
-        """Encoder and pre-memory features batched over all scans, then the recurrence, then decode."""
-        s, b = len(points), points[0].shape[0]
-        dense = self.dense
-        bev = self.encoder(torch.cat(points), torch.cat(masks))
-        xs = dense.features(bev).split(b)
-        hidden, hiddens, compensated = None, [], []
-        for t in range(s):
-            ego = self.make_ego_map(None if t == 0 or steps is None else steps[t], b).to(bev.device)
-            hidden, comp = dense.recur(xs[t], hidden, ego)
-            hiddens.append(hidden)
-            if t > 0 and with_compensated:
-                compensated.append(comp)
-        decoded = dense.decode(torch.cat(hiddens))
-        heads = [HeadOutput(c, x) for c, x in zip(decoded.cls_logits.split(b), decoded.box.split(b), strict=True)]
-        return heads, compensated
 
     # -- host-side preparation -------------------------------------------------------------------------
     def prepare(self, frames: Sequence[Frame], training: bool = False, rng: np.random.Generator | None = None,
@@ -301,7 +340,7 @@ class TimePillars(PillarGeometry, nn.Module):
                 cloud = scan_points(scans[t])
                 if self.preprocessing and t < s - 1:
                     cloud = transform_points(cloud, relative_transform(f.key.pose, scans[t].pose))
-                clouds.append(prepare_points(cloud, self.grid, self.n_points, 4, training, rng))
+                clouds.append(prepare_points(cloud, self.grid, self.n_points, 4, training, rng, self.subsample))
             p, m = collate(clouds)
             points.append(p)
             masks.append(m)
@@ -340,4 +379,5 @@ def build_timepillars(cfg: TimePillarsConfig) -> TimePillars:
     aux = None
     if isinstance(motion, ConvMotion) and cfg.motion.aux_head:
         aux = AuxOccupancyHead(memory.hidden_channels, cfg.motion.aux_channels)
-    return TimePillars(encoder, dense, n_points=cfg.n_points, num_scans=cfg.num_scans, aux_head=aux)
+    return TimePillars(encoder, dense, n_points=cfg.n_points, num_scans=cfg.num_scans, aux_head=aux,
+                       subsample=cfg.subsample)

@@ -13,7 +13,15 @@ from tp_plugin.registries import HEADS, MEMORY, MODELS, MOTION
 from ..backbone import output_stride
 from ..motion import required_shift_cells
 from ..shift_warp import dla_chunk_channels
-from .common import TINY_GRID, ZOD_120M_GRID, PillarDetectorConfig, channel_preset
+from .common import (
+    LITE_120M_CHANNELS,
+    LITE_120M_GRID,
+    LITE_120M_STRIDES,
+    TINY_GRID,
+    ZOD_120M_GRID,
+    PillarDetectorConfig,
+    channel_preset,
+)
 
 
 class TimePillarsConfig(PillarDetectorConfig):
@@ -74,21 +82,33 @@ class TimePillarsConfig(PillarDetectorConfig):
         return grid.downsampled(self.backbone.stride) if self.memory_placement == "after_backbone" else grid
 
 
-def timepillars_overrides(channels: int, grid: dict, n_points: int, hidden: int | None = None) -> dict:
-    """Preset overrides for C channels: backbone widths for C, memory and head on `hidden` (default C)."""
+def timepillars_overrides(channels: int, grid: dict, n_points: int, hidden: int | None = None,
+                          backbone: dict | None = None, reach: int = 0) -> dict:
+    """Preset overrides for C channels: backbone widths for C, memory and head on `hidden` (default C).
+
+    The memory grid is the pillar grid downsampled by the backbone's output stride; the conv motion
+    starts from the exact warp on it and reaches the ZOD-like motion range there (at least `reach` cells).
+    """
     h = channels if hidden is None else hidden
+    bb = dict(backbone or {})
+    stride = output_stride(bb.get("layer_strides", (2, 2, 2)), bb.get("upsample_strides", (1, 2, 4)))
+    memory = BevGrid(tuple(grid["x_range"]), tuple(grid["y_range"]), tuple(grid["z_range"]),
+                     grid["cell_size"] * stride)
     return {
         "n_points": n_points,
-        **channel_preset(channels, encoder=dict(grid), head={"in_channels": h}),
+        **channel_preset(channels, encoder=dict(grid), head={"in_channels": h}, backbone=bb),
         "memory": {"type": "convgru", "input_channels": h, "hidden_channels": h, "kernel_size": 3},
-        # start the learned warp from the exact geometry of the 0.4 m memory grid (docs/models_timepillars.md)
-        "motion": {"type": "conv", "channels": h, "max_shift_cells": 11, "init_cell_size": 2 * grid["cell_size"]},
+        # start the learned warp from the exact geometry of the memory grid (docs/models_timepillars.md)
+        "motion": {"type": "conv", "channels": h, "max_shift_cells": max(required_shift_cells(memory), reach),
+                   "init_cell_size": memory.cell_size},
     }
 
 
 PRESETS = {
     "zod-120m": timepillars_overrides(64, ZOD_120M_GRID, 200_000),
-    "tiny": timepillars_overrides(16, TINY_GRID, 16_384),
+    "tiny": timepillars_overrides(16, TINY_GRID, 16_384, reach=11),
+    # per scan as PointPillars: N_t covers one paper-world keyframe inside the range (docs/training.md)
+    "lite-120m": timepillars_overrides(LITE_120M_CHANNELS, LITE_120M_GRID, 100_000, backbone=LITE_120M_STRIDES),
 }
 
 

@@ -7,7 +7,10 @@ h, sin(yaw), cos(yaw). H indexes x and W indexes y on the head grid: cell (i, j)
 downsampled by the backbone stride, e.g. ``BevGrid().downsampled(2)``).
 
 Each cell yields at most one box: the foreground class with the highest softmax probability,
-kept when that probability reaches the class's score threshold.
+kept when that probability reaches the class's score threshold. With ``local_max_kernel`` k, a cell
+is kept only where that probability is also the maximum of its class's probability map over the
+k x k cells around it (ties kept): a per-cell head puts one blob of high scores on each object, so
+this drops most of the blob's duplicates before NMS (the trade-off: the pipeline module).
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from typing import Any
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from tp_plugin.data.types import CLASS_NAMES, BevGrid, Boxes
 
@@ -33,6 +37,13 @@ def score_thresholds(threshold: float | Sequence[float], num_classes: int = len(
     return values
 
 
+def check_local_max_kernel(kernel: int | None) -> int | None:
+    """The local-maximum window (odd, >= 1; 1 keeps every cell) or None (no filter)."""
+    if kernel is not None and (isinstance(kernel, bool) or kernel < 1 or kernel % 2 == 0):
+        raise ValueError(f"local_max_kernel must be an odd integer >= 1 or None, got {kernel!r}")
+    return kernel
+
+
 def decode_head_maps(
     cls_logits: torch.Tensor | np.ndarray,
     box: torch.Tensor | np.ndarray,
@@ -40,22 +51,28 @@ def decode_head_maps(
     score_threshold: float | Sequence[float] = 0.3,
     max_candidates: int | None = None,
     min_size: float = 0.01,
+    local_max_kernel: int | None = None,
 ) -> list[Boxes]:
     """Scored Boxes in the ego frame for every batch item.
 
     grid is the head-output grid (its nx, ny must equal the maps' H, W). max_candidates keeps only
-    the highest-scoring cells per item; min_size raises degenerate extents (a ReLU can output 0) so
-    every box has a positive size, as the metrics require.
+    the highest-scoring cells per item (after the other filters); min_size raises degenerate extents
+    (a ReLU can output 0) so every box has a positive size, as the metrics require.
+    local_max_kernel k keeps only cells whose best class probability is the maximum of that class's
+    map in the k x k window around them (see the module docstring); None keeps every cell.
     """
     logits = torch.as_tensor(cls_logits)
     params = torch.as_tensor(box)
     _check_shapes(logits, params, grid)
     thresholds = score_thresholds(score_threshold, logits.shape[1] - 1)
+    check_local_max_kernel(local_max_kernel)
     with torch.no_grad():
         probs = torch.softmax(logits.float(), dim=1)[:, 1:]
         score, label = probs.max(dim=1)  # (B, H, W)
         thr = torch.tensor(thresholds, dtype=score.dtype, device=score.device)[label]
         keep = score >= thr
+        if local_max_kernel is not None and local_max_kernel > 1:
+            keep &= _class_local_max(probs, label, local_max_kernel)
         results = []
         for b in range(logits.shape[0]):
             ii, jj = torch.nonzero(keep[b], as_tuple=True)
@@ -69,9 +86,17 @@ def decode_head_maps(
 
 
 def decode_head(output: Any, grid: BevGrid, score_threshold: float | Sequence[float] = 0.3,
-                max_candidates: int | None = None) -> list[Boxes]:
+                max_candidates: int | None = None, local_max_kernel: int | None = None) -> list[Boxes]:
     """decode_head_maps for a HeadOutput-like object with ``cls_logits`` and ``box`` attributes."""
-    return decode_head_maps(output.cls_logits, output.box, grid, score_threshold, max_candidates)
+    return decode_head_maps(output.cls_logits, output.box, grid, score_threshold, max_candidates,
+                            local_max_kernel=local_max_kernel)
+
+
+def _class_local_max(probs: torch.Tensor, label: torch.Tensor, kernel: int) -> torch.Tensor:
+    """(B, H, W) bool: the cell's probability of its label is the max of that class's k x k window."""
+    pooled = F.max_pool2d(probs, kernel, stride=1, padding=kernel // 2)  # pads with -inf
+    index = label.unsqueeze(1)
+    return (probs.gather(1, index) >= pooled.gather(1, index)).squeeze(1)
 
 
 def _boxes_from_cells(ii: torch.Tensor, jj: torch.Tensor, cells: torch.Tensor, label: torch.Tensor,

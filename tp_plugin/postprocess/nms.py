@@ -1,9 +1,15 @@
 """Class-wise greedy non-maximum suppression on the exact BEV IoU of rotated boxes.
 
 Boxes are visited by descending score; a box is kept unless a kept box of the same class overlaps
-it with IoU strictly above the threshold. Only pairs whose circumscribed circles touch are
-clipped (see rotated_iou.candidate_pairs), so the cost grows with the number of near neighbours,
-not with N^2 polygon clippings.
+it with IoU strictly above the threshold. The result equals that plain greedy over all pairs with
+rotated_iou_pairs, computed with far fewer clippings:
+
+- only boxes whose circumscribed circles touch are paired (rotated_iou.BoxGrid, a uniform grid);
+- a pair is only formed where the greedy needs it: from a box still alive to a later box still
+  alive. Boxes are resolved in blocks of consecutive ranks with one vectorised step per block:
+  the pairs inside the block and those from the previous block's kept boxes to later boxes, so
+  the many duplicates that an early box suppresses never look for their own neighbours;
+- a pair is only clipped where its cheap iou_bounds leave the threshold between them.
 """
 
 from __future__ import annotations
@@ -11,7 +17,13 @@ from __future__ import annotations
 import numpy as np
 
 from tp_plugin.data.types import Boxes
-from tp_plugin.postprocess.rotated_iou import bev_boxes, candidate_pairs, rotated_iou_pairs
+from tp_plugin.postprocess.rotated_iou import BoxGrid, bev_boxes, iou_bounds, rotated_iou_pairs
+
+_BLOCK = 256  # ranks resolved together: fewer numpy calls vs pairs from boxes the block suppresses
+# A pair is decided by its bounds only when they clear the threshold by this much: far above the
+# rounding of the bounds and the error of the clipping (< 1e-9 against shapely, tests/postprocess),
+# so the decision is the one the clipped IoU would give.
+_BOUND_MARGIN = 1e-5
 
 
 def nms_bev(bev: np.ndarray, scores: np.ndarray, iou_threshold: float) -> np.ndarray:
@@ -28,23 +40,50 @@ def nms_bev(bev: np.ndarray, scores: np.ndarray, iou_threshold: float) -> np.nda
     order = np.argsort(-scores, kind="stable")
     ranked = bev[order]
     n = len(ranked)
-    ia, ib = candidate_pairs(ranked, ranked)
-    later = ia < ib  # each unordered pair once, as (higher-ranked, lower-ranked)
-    ia, ib = ia[later], ib[later]
-    overlap = rotated_iou_pairs(ranked[ia], ranked[ib]) > iou_threshold
-    ia, ib = ia[overlap], ib[overlap]
-    # CSR adjacency: for ranked box i, the lower-ranked boxes it would suppress.
-    by_src = np.argsort(ia, kind="stable")
-    ia, ib = ia[by_src], ib[by_src]
-    starts = np.searchsorted(ia, np.arange(n + 1))
+    grid = BoxGrid(ranked)
     suppressed = np.zeros(n, dtype=bool)
-    keep = []
-    for i in range(n):
-        if suppressed[i]:
-            continue
-        keep.append(i)
-        suppressed[ib[starts[i]:starts[i + 1]]] = True
-    return order[np.asarray(keep, dtype=np.int64)]
+    kept = np.zeros(n, dtype=bool)
+    s_prev = d_prev = np.zeros(0, np.int64)  # the previous block's pairs to later blocks
+    for lo in range(0, n, _BLOCK):
+        hi = min(n, lo + _BLOCK)
+        outer = kept[s_prev] & ~suppressed[d_prev]
+        s, d = grid.near(lo + np.flatnonzero(~suppressed[lo:hi]))  # grouped by s, ascending
+        later = (d > s) & ~suppressed[d]
+        s, d = s[later], d[later]
+        inner = d < hi
+        s_all = np.concatenate([s_prev[outer], s[inner]])
+        d_all = np.concatenate([d_prev[outer], d[inner]])
+        if len(s_all):
+            over = _overlaps(ranked[s_all], ranked[d_all], iou_threshold)
+            n_outer = int(outer.sum())
+            suppressed[d_all[:n_outer][over[:n_outer]]] = True
+            _greedy_block(suppressed, s_all[n_outer:][over[n_outer:]], d_all[n_outer:][over[n_outer:]])
+        kept[lo:hi] = ~suppressed[lo:hi]
+        s_prev, d_prev = s[~inner], d[~inner]
+    return order[np.nonzero(kept)[0]]
+
+
+def _overlaps(a: np.ndarray, b: np.ndarray, iou_threshold: float) -> np.ndarray:
+    """rotated_iou_pairs(a, b) > iou_threshold, clipping only the pairs the bounds leave open."""
+    lower, upper = iou_bounds(a, b)
+    over = lower > iou_threshold + _BOUND_MARGIN
+    open_ = ~over & (upper > iou_threshold - _BOUND_MARGIN)
+    if open_.any():
+        over[open_] = rotated_iou_pairs(a[open_], b[open_]) > iou_threshold
+    return over
+
+
+def _greedy_block(suppressed: np.ndarray, src: np.ndarray, dst: np.ndarray) -> None:
+    """The greedy inside one block over its overlapping pairs (src < dst, grouped by ascending src).
+
+    A source suppressed by an earlier one in the block suppresses nothing.
+    """
+    if len(src) == 0:
+        return
+    heads = np.flatnonzero(np.r_[True, src[1:] != src[:-1]])
+    for i, a, b in zip(src[heads].tolist(), heads.tolist(), [*heads[1:].tolist(), len(src)], strict=True):
+        if not suppressed[i]:
+            suppressed[dst[a:b]] = True
 
 
 def rotated_nms(

@@ -6,6 +6,9 @@ it, heading in radians about +z. Two rectangles intersect in a convex polygon wh
 candidates are computed for every pair at once, the valid ones are ordered by angle around their
 centroid and the shoelace formula gives the area. The result is exact up to float rounding
 (checked against shapely polygons in tests/postprocess).
+
+Around the clipping: iou_bounds brackets the IoU of a pair without clipping, and BoxGrid (behind
+candidate_pairs) finds the pairs that can overlap at all, through a uniform grid.
 """
 
 from __future__ import annotations
@@ -59,6 +62,55 @@ def rotated_iou_pairs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.clip(iou, 0.0, 1.0)
 
 
+def iou_bounds(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Cheap lower and upper bounds on rotated_iou_pairs(a, b) (no clipping): (K, 5) x 2 -> (K,) x 2.
+
+    In the frame of either box, the intersection lies in the rectangle spanned by the overlaps of
+    both boxes' extents along that box's axes (upper bound; 0 where they are separated along one of
+    the 4 axes, the boxes then do not intersect), and it contains the intersection of that box
+    with the largest scaled copy of the other box that is aligned with it and fits inside the
+    other box (lower bound). The IoU grows with the intersection I: I / (area_a + area_b - I).
+    """
+    a, b = _as_bev(a), _as_bev(b)
+    dx, dy = b[:, 0] - a[:, 0], b[:, 1] - a[:, 1]
+    turn = b[:, 4] - a[:, 4]
+    c, s = np.abs(np.cos(turn)), np.abs(np.sin(turn))
+    area_a, area_b = a[:, 2] * a[:, 3], b[:, 2] * b[:, 3]
+    upper = np.minimum(area_a, area_b)
+    lower = np.zeros_like(upper)
+    for own, other, sign in ((a, b, 1.0), (b, a, -1.0)):
+        cos, sin = np.cos(own[:, 4]), np.sin(own[:, 4])
+        along = sign * (dx * cos + dy * sin)  # the other box's centre in this box's frame
+        across = sign * (-dx * sin + dy * cos)
+        half_l, half_w = own[:, 2] / 2, own[:, 3] / 2
+        p, q = other[:, 2] / 2, other[:, 3] / 2
+        reach_l, reach_w = p * c + q * s, p * s + q * c  # the other box's half projections
+        upper = np.minimum(upper, _overlap(half_l, along, reach_l) * _overlap(half_w, across, reach_w))
+        # (lam p, lam q) aligned with this box fits in the other box: its corners project inside.
+        lam = np.minimum(_ratio(p, reach_l), _ratio(q, reach_w)) * (1.0 - 1e-9)
+        inner = _overlap(half_l, along, lam * p) * _overlap(half_w, across, lam * q)
+        lower = np.maximum(lower, inner)
+    return _iou_of(lower, area_a, area_b), _iou_of(upper, area_a, area_b)
+
+
+def _overlap(half: np.ndarray, centre: np.ndarray, reach: np.ndarray) -> np.ndarray:
+    """Length of [-half, half] intersected with [centre - reach, centre + reach] (0 if disjoint)."""
+    return np.maximum(0.0, np.minimum(half, centre + reach) - np.maximum(-half, centre - reach))
+
+
+def _ratio(num: np.ndarray, den: np.ndarray) -> np.ndarray:
+    out = np.zeros_like(num)
+    np.divide(num, den, out=out, where=den > 0)
+    return out
+
+
+def _iou_of(inter: np.ndarray, area_a: np.ndarray, area_b: np.ndarray) -> np.ndarray:
+    union = area_a + area_b - inter
+    iou = np.zeros_like(inter)
+    np.divide(inter, union, out=iou, where=union > 0)
+    return iou
+
+
 def rotated_iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """BEV IoU of every box in a (N, 5) with every box in b (M, 5) -> (N, M).
 
@@ -77,24 +129,89 @@ def rotated_iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def candidate_pairs(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Index pairs (i, j) whose circumscribed circles overlap: the only pairs with a non-zero IoU.
 
-    Rows of a are processed in blocks so memory stays bounded for thousands of boxes.
+    Sorted by i, then j. Found through a BoxGrid over b, so the cost grows with the number of near
+    neighbours, not with N * M.
     """
     a, b = _as_bev(a), _as_bev(b)
-    ra = 0.5 * np.hypot(a[:, 2], a[:, 3])
-    rb = 0.5 * np.hypot(b[:, 2], b[:, 3])
-    rows = max(1, _CHUNK // max(1, len(b)))
-    found_a, found_b = [], []
-    for start in range(0, len(a), rows):
-        sl = slice(start, start + rows)
-        dx = a[sl, None, 0] - b[None, :, 0]
-        dy = a[sl, None, 1] - b[None, :, 1]
-        reach = ra[sl, None] + rb[None, :] + _EPS
-        ia, ib = np.nonzero(dx * dx + dy * dy <= reach * reach)
-        found_a.append(ia + start)
-        found_b.append(ib)
-    if not found_a:
-        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    return np.concatenate(found_a).astype(np.int64), np.concatenate(found_b).astype(np.int64)
+    ia, ib = BoxGrid(b, queries=a).near(np.arange(len(a)))
+    sort = np.argsort(ia * len(b) + ib, kind="stable")
+    return ia[sort], ib[sort]
+
+
+def candidate_pairs_within(boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """candidate_pairs(boxes, boxes) restricted to i < j (each unordered pair once), sorted by i, j."""
+    boxes = _as_bev(boxes)
+    ia, ib = BoxGrid(boxes).near(np.arange(len(boxes)))
+    later = ia < ib
+    ia, ib = ia[later], ib[later]
+    sort = np.argsort(ia * len(boxes) + ib, kind="stable")
+    return ia[sort], ib[sort]
+
+
+class BoxGrid:
+    """BEV boxes bucketed in square cells at least as wide as the largest reach, queried by box.
+
+    Two boxes whose circumscribed circles touch (centre distance <= sum of radii + 1e-9) lie in the
+    same or neighbouring cells, so a query only meets the boxes of its 3 x 3 cells. Cell keys are
+    ``kx * span + ky`` with kx, ky >= 1: the 3 cells ky - 1 .. ky + 1 of a column have consecutive
+    keys, one range of the key-sorted boxes. queries (default: the boxes themselves) are the boxes
+    near() is asked about. Non-finite centres or sizes, or keys that would overflow, put every box
+    in one cell: near() then tests all pairs, which gives the same pairs.
+    """
+
+    def __init__(self, boxes: np.ndarray, queries: np.ndarray | None = None) -> None:
+        self.boxes = _as_bev(boxes)
+        self.queries = self.boxes if queries is None else _as_bev(queries)
+        self.radius, self.query_radius = _radius(self.boxes), _radius(self.queries)
+        centres = np.concatenate([self.boxes[:, :2], self.queries[:, :2]])
+        reach = self.radius.max(initial=0.0) + self.query_radius.max(initial=0.0)
+        cell = (reach + _EPS) * (1.0 + 1e-6) + 1e-9  # the margin covers rounding in centre / cell
+        if (np.isfinite(cell) and np.isfinite(centres).all()
+                and np.abs(centres).max(initial=0.0) / cell < 2.0**28):  # keys fit in int64
+            k = np.floor(centres / cell).astype(np.int64)
+            k -= k.min(axis=0, initial=0) - 1
+            self.span = int(k[:, 1].max(initial=0)) + 2
+            keys = k[:, 0] * self.span + k[:, 1]
+        else:
+            self.span, keys = 3, np.zeros(len(centres), np.int64)
+        # Contiguous copies of the columns the circle test reads: (x, y, radius) of queries and boxes.
+        self._q = [np.ascontiguousarray(v) for v in (self.queries[:, 0], self.queries[:, 1], self.query_radius)]
+        self._b = [np.ascontiguousarray(v) for v in (self.boxes[:, 0], self.boxes[:, 1], self.radius)]
+        self._query_keys = keys[len(self.boxes):]
+        self._order = np.argsort(keys[:len(self.boxes)], kind="stable")
+        self._sorted = keys[:len(self.boxes)][self._order]
+
+    def near(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Touching pairs (q, j) of queries[rows] and boxes, grouped by q in the order of rows."""
+        rows = np.asarray(rows, dtype=np.int64)
+        columns = self._query_keys[rows, None] + self.span * np.array([-1, 0, 1])  # (K, 3)
+        starts = np.searchsorted(self._sorted, columns - 1, "left").ravel()
+        count = np.searchsorted(self._sorted, columns + 1, "right").ravel() - starts
+        owners = np.repeat(rows, 3)
+        ends = np.cumsum(count)
+        cuts = np.searchsorted(ends, np.arange(_CHUNK, ends[-1] if len(ends) else 0, _CHUNK), "right")
+        found_q, found_j = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
+        for k0, k1 in zip(np.r_[0, cuts], np.r_[cuts, len(count)], strict=True):  # bounded blocks
+            cnt = count[k0:k1]
+            q = np.repeat(owners[k0:k1], cnt)
+            j = self._order[np.arange(len(q)) + np.repeat(starts[k0:k1] - (np.cumsum(cnt) - cnt), cnt)]
+            hit = _touching(*(v[q] for v in self._q), *(v[j] for v in self._b))
+            found_q.append(q[hit])
+            found_j.append(j[hit])
+        return np.concatenate(found_q), np.concatenate(found_j)
+
+
+def _radius(bev: np.ndarray) -> np.ndarray:
+    return 0.5 * np.hypot(bev[:, 2], bev[:, 3])
+
+
+def _touching(xa: np.ndarray, ya: np.ndarray, ra: np.ndarray, xb: np.ndarray, yb: np.ndarray,
+              rb: np.ndarray) -> np.ndarray:
+    """The circle test of candidate_pairs; the same numbers whichever box comes first."""
+    dx = xa - xb
+    dy = ya - yb
+    reach = ra + rb + _EPS
+    return dx * dx + dy * dy <= reach * reach
 
 
 def _as_bev(boxes: np.ndarray) -> np.ndarray:

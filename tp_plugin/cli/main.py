@@ -14,6 +14,7 @@ COMMANDS = (
     "list_cmd",
     "show",
     "build",
+    "train_cmd",
     "eval_cmd",
     "viz",
     "export_cmd",

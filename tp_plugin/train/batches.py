@@ -1,0 +1,103 @@
+"""Training batches: cached frames -> augmented frames -> model inputs + head-grid targets, in the workers.
+
+`TrainFrames` is the map-style dataset the DataLoader indexes with `SampleRequest`s from
+`TrainBatchSampler`: each request names a frame, the number of past scans the model reads for it
+and a per-sample seed, so augmentation and point subsampling do not depend on the number of workers.
+`collate_batch` turns the frames into the model's own inputs (`model.prepare(..., training=True)`)
+and the targets (`assign_targets` on the head grid). Both run in DataLoader workers.
+
+Positives. The cache marks a box `ignore` when none of the scans it returns shows a point of it; the
+frame holds exactly the scans the model reads (the keyframe for PointPillars, 3 scans for MF
+PointPillars, the k warm-up scans and the keyframe for TimePillars), so an object counts as a positive
+when any scan the model reads shows it, and is masked out of both losses otherwise.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch
+
+from tp_plugin.models.protocol import ModelInputs
+
+from .augment import AugmentConfig, augment_frame
+from .render_cache import RenderCache
+from .sampling import SampleRequest
+from .targets import HeadTargets, assign_targets
+
+
+class TrainSample(NamedTuple):
+    """One augmented frame with exactly the scans the model reads, and the seed of its own RNG."""
+
+    frame: Any  # tp_plugin.data.types.Frame
+    seed: int
+
+
+class TrainBatch(NamedTuple):
+    """A collated step: the model's inputs, the targets on its head grid, and bookkeeping."""
+
+    inputs: ModelInputs
+    targets: HeadTargets
+    num_scans: int
+    frame_ids: tuple[str, ...]
+
+
+def scans_read(model: Any, num_past: int) -> int:
+    """How many scans (keyframe included) the model reads for a sample warmed up on `num_past` past scans."""
+    if model.state_kind == "hidden":
+        return 1 + num_past
+    return int(model.num_scans)
+
+
+class TrainFrames:
+    """Map-style dataset over a RenderCache, indexed by SampleRequest (see the module docstring)."""
+
+    def __init__(self, cache: RenderCache, model: Any, augment: AugmentConfig) -> None:
+        self.cache = cache
+        self.model = model
+        self.augment = augment
+
+    def __len__(self) -> int:
+        return len(self.cache.dataset)
+
+    def __getitem__(self, request: SampleRequest) -> TrainSample:
+        num_scans = scans_read(self.model, request.num_past)
+        cached = self.cache.frame(request.index, num_scans)
+        rng = np.random.default_rng(request.seed)
+        frame = augment_frame(cached.frame, self.augment, rng) if self.augment.enabled else cached.frame
+        return TrainSample(frame, request.seed)
+
+
+class Collator:
+    """collate_fn: TrainSamples -> TrainBatch with the model's `prepare` and `assign_targets`."""
+
+    def __init__(self, model: Any) -> None:
+        self.model = model
+
+    def __call__(self, samples: Sequence[TrainSample]) -> TrainBatch:
+        frames = [s.frame for s in samples]
+        num_scans = 1 + min(len(f.past) for f in frames)
+        rng = np.random.default_rng([s.seed for s in samples])
+        if self.model.state_kind == "hidden":
+            inputs = self.model.prepare(frames, training=True, rng=rng, num_scans=num_scans)
+        else:
+            inputs = self.model.prepare(frames, training=True, rng=rng)
+        targets = assign_targets([f.boxes for f in frames], self.model.head_grid)
+        return TrainBatch(inputs, targets, num_scans, tuple(f.frame_id for f in frames))
+
+
+def inputs_to(inputs: ModelInputs, device: torch.device) -> ModelInputs:
+    """The model inputs moved to a device (a no-op on CPU)."""
+    if device.type == "cpu":
+        return inputs
+    return type(inputs)(*[tuple(t.to(device, non_blocking=True) for t in v) if isinstance(v, tuple)
+                          else v.to(device, non_blocking=True) for v in inputs])
+
+
+def targets_to(targets: HeadTargets, device: torch.device) -> HeadTargets:
+    """The targets moved to a device."""
+    if device.type == "cpu":
+        return targets
+    return HeadTargets(*[t.to(device, non_blocking=True) for t in targets])

@@ -1,0 +1,35 @@
+"""The trainer's periodic evaluation: val keyframes from the render cache, scored with tp eval's metrics.
+
+Ground truth carries the dataset's ignore rule (no point in any of the keyframe's 1 + num_past
+scans), the same for all three models: every val frame is read with all its scans, and each model
+reads the ones it uses (TimePillars streams up to `past_scans` of them before the keyframe).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+from tp_plugin.eval.inference import predict_frames
+from tp_plugin.eval.metrics import EvalSettings, evaluate
+from tp_plugin.eval.report import result_to_json
+from tp_plugin.postprocess.pipeline import PostprocessConfig
+
+from .render_cache import RenderCache
+
+
+def evaluate_model(model: Any, cache: RenderCache, frames: int, score_floor: float, past_scans: int,
+                   batch_size: int, device: torch.device | str) -> dict[str, Any]:
+    """tp eval's JSON contract (NDS, mAP, classes, bins, ...) of `model` on the first `frames` val frames.
+
+    The model is put back in training mode afterwards only by the caller (it is left in eval mode).
+    """
+    n = min(frames, len(cache.dataset))
+    scans = 1 + cache.dataset.settings.num_past
+    post = PostprocessConfig(score_threshold=score_floor)
+    was_training = model.training
+    gt, pred = predict_frames(model, (cache.frame(i, scans).frame for i in range(n)), post, batch_size, device,
+                              past_scans=past_scans)
+    model.train(was_training)
+    return result_to_json(evaluate(gt, pred, EvalSettings()))

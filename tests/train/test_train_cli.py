@@ -49,6 +49,12 @@ def test_tp_train_runs_from_the_cli_and_refuses_bad_input(tmp_path, train_cache,
     assert "did you mean 'pointpillars-lite-120m'" in capsys.readouterr().err
     assert main(["train", "--resume", str(tmp_path / "nothing")]) == 2
     assert "no config.json there" in capsys.readouterr().err
+    assert main(["train", str(cfg_file), "--out", str(tmp_path / "z"), "--set", 'transfer.freeze=["encodr"]']) == 2
+    err = capsys.readouterr().err
+    assert "no module 'encodr'" in err and "did you mean 'encoder'" in err and len(err.strip().splitlines()) == 1
+    # the refused run left only its config.json: the same --out can be used again
+    assert main(["train", str(cfg_file), "--out", str(tmp_path / "z"), "--set", "steps=1", "--no-progress"]) == 0
+    capsys.readouterr()
     (tmp_path / "bad.json").write_text("{")
     assert main(["train", str(tmp_path / "bad.json"), "--out", str(tmp_path / "y")]) == 2
     err = capsys.readouterr().err

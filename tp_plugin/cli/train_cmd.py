@@ -59,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         result = train(data, run_dir, resume=args.resume is not None, progress=not args.no_progress)
-    except (TrainError, ConfigError) as exc:
+    except (TrainError, ConfigError, ValueError) as exc:
         raise CLIError(" ".join(str(exc).split())) from None
     best = result["best"]
     print(f"trained {result['step']} steps in {run_dir}: best val NDS {best['nds']:.3f} at step {best['step']} "

@@ -3,7 +3,7 @@
 `TrainFrames` is the map-style dataset the DataLoader indexes with `SampleRequest`s from
 `TrainBatchSampler`: each request names a frame, the number of past scans the model reads for it
 and a per-sample seed, so augmentation and point subsampling do not depend on the number of workers.
-`collate_batch` turns the frames into the model's own inputs (`model.prepare(..., training=True)`)
+`Collator` turns the frames into the model's own inputs (`model.prepare(..., training=True)`)
 and the targets (`assign_targets` on the head grid). Both run in DataLoader workers.
 
 Positives. The cache marks a box `ignore` when none of the scans it returns shows a point of it; the

@@ -7,6 +7,7 @@ import math
 import os
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from datetime import timedelta
 from typing import Any
 
 import numpy as np
@@ -48,8 +49,11 @@ def init_distributed(device: str) -> DistInfo:
 
     rank, local = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", "0"))
     backend = "nccl" if device.startswith("cuda") else "gloo"
+    if backend == "nccl":
+        torch.cuda.set_device(local)
     if not dist.is_initialized():
-        dist.init_process_group(backend=backend)
+        # rank 0 alone renders the cache and evaluates while the others wait: a generous timeout
+        dist.init_process_group(backend=backend, timeout=timedelta(hours=2))
     return DistInfo(rank, world, local)
 
 

@@ -24,6 +24,7 @@ import torch
 from torch import nn
 
 from tp_plugin.atomic import write_text_atomic
+from tp_plugin.models.head import AnchorFreeHead
 from tp_plugin.models.protocol import check_detector
 from tp_plugin.models.weights import CheckpointError, save_weights, transfer_weights
 from tp_plugin.registries import DATASETS, MODELS, load_builtins
@@ -94,11 +95,24 @@ def prepare_run(cfg_data: dict[str, Any] | None, run_dir: Path, resume: bool) ->
                                  f"{', '.join(diff)}; resume without a config or start a new run")
         return validate_train_config(saved)
     cfg = validate_train_config(cfg_data or {})
-    if cfg_file.exists():
+    if cfg_file.exists() and (latest_checkpoint(run_dir) is not None or (run_dir / "metrics.jsonl").exists()):
         raise TrainError(f"--out {run_dir} already holds a run (config.json); use --resume {run_dir} or another --out")
+    # a folder with a config.json but no step (a run refused at setup) is taken over
     run_dir.mkdir(parents=True, exist_ok=True)
     write_text_atomic(cfg_file, json.dumps(train_config_dict(cfg), indent=2) + "\n")
     return cfg
+
+
+def _device_of(cfg_data: dict[str, Any] | None, run_dir: Path, resume: bool) -> str:
+    """The run's device before anything is validated (it picks the process group's backend)."""
+    data = cfg_data
+    if data is None and resume and (run_dir / "config.json").is_file():
+        try:
+            data = json.loads((run_dir / "config.json").read_text())
+        except (OSError, ValueError):
+            data = None
+    device = data.get("device", "cpu") if isinstance(data, dict) else "cpu"
+    return device if isinstance(device, str) else "cpu"
 
 
 def train(cfg_data: dict[str, Any] | None, run_dir: str | Path, *, resume: bool = False,
@@ -106,7 +120,7 @@ def train(cfg_data: dict[str, Any] | None, run_dir: str | Path, *, resume: bool 
     """Train (or resume) a run; returns the final record (step, best NDS, last eval). See the module docstring."""
     load_builtins()
     run_dir = Path(run_dir)
-    dist = init_distributed(str((cfg_data or {}).get("device", "cpu")) if cfg_data else "cpu")
+    dist = init_distributed(_device_of(cfg_data, run_dir, resume))
     if dist.is_main:
         cfg = prepare_run(cfg_data, run_dir, resume)
     if dist.distributed:
@@ -142,17 +156,24 @@ class _Run:
         self.transfer_report: dict[str, Any] | None = None
         if cfg.transfer.init_from and not resume:
             self._init_from(cfg.transfer.init_from)
-        self.frozen = freeze_modules(self.model, cfg.transfer.freeze)
+        if dist.distributed and self.device.type == "cuda":
+            sync_batchnorm_except_masked(self.model)  # before freezing, moving and the optimiser
+        try:
+            self.frozen = freeze_modules(self.model, cfg.transfer.freeze)
+        except ValueError as exc:
+            raise TrainError(str(exc)) from None
         self.frozen_bn = frozen_norms(self.model, self.frozen)
         self.stats = self._class_stats(resume)
         self.class_weights = class_weights(self.stats["frequencies"], cfg.loss.class_weight_power).to(self.device)
         self.model.to(self.device)
-        if dist.distributed and self.device.type == "cuda":
-            sync_batchnorm_except_masked(self.model)  # before the optimiser takes the parameters
+        self.scaler = torch.amp.GradScaler(enabled=cfg.amp and self.device.type == "cuda")
         self.optimizer = make_optimizer(self.model, cfg.optim)
         self.scheduler = make_scheduler(self.optimizer, cfg.steps, cfg.schedule)
-        self.sampler = TrainBatchSampler(len(self.train_ds), cfg.batch_size, seed=cfg.seed, k_range=self.k_range,
-                                         rank=dist.rank, world_size=dist.world_size)
+        try:
+            self.sampler = TrainBatchSampler(len(self.train_ds), cfg.batch_size, seed=cfg.seed, k_range=self.k_range,
+                                             rank=dist.rank, world_size=dist.world_size)
+        except ValueError as exc:
+            raise TrainError(f"train_data / batch_size: {exc}") from None
         self.step, self.best = 0, {"nds": -1.0, "step": None}
         if resume:
             self._resume()
@@ -160,9 +181,11 @@ class _Run:
         if dist.distributed:
             from torch.nn.parallel import DistributedDataParallel
 
+            # a k = 0 batch leaves the aux head without gradient: let DDP look for unused parameters then
+            unused = self.k_range[0] == 0 and getattr(self.model, "aux_head", None) is not None
             self.forward = DistributedDataParallel(
-                self.forward, device_ids=[self.device.index] if self.device.type == "cuda" else None)
-        self.scaler = torch.amp.GradScaler(enabled=cfg.amp and self.device.type == "cuda")
+                self.forward, device_ids=[self.device.index] if self.device.type == "cuda" else None,
+                find_unused_parameters=unused)
 
     # -- setup ------------------------------------------------------------------------------------
     def _init_from(self, path: str) -> None:
@@ -185,12 +208,13 @@ class _Run:
         freq = class_frequencies(frames, self.model.head_grid)
         stats = {"frequencies": freq.tolist(), "frames": n,
                  "weights": class_weights(freq, self.cfg.loss.class_weight_power).tolist()}
-        head = self.model.dense.head
+        head = getattr(self.model.dense, "head", None)  # plugin models may have another head: left as built
         transferred = self.transfer_report is not None and any(
             name == "dense.head.cls.weight" for name in self.transfer_report.get("transferred", []))
-        if not transferred:
+        initialise = isinstance(head, AnchorFreeHead) and not transferred
+        if initialise:
             init_class_bias(head, freq)
-        stats["bias_initialised"] = not transferred
+        stats["bias_initialised"] = initialise
         if self.dist.is_main:
             write_text_atomic(path, json.dumps(stats, indent=2) + "\n")
         return stats
@@ -205,6 +229,8 @@ class _Run:
             raise TrainError(f"--resume: {exc}") from None
         self.step = int(state["step"])
         self.best = dict(state.get("best", self.best))
+        if state.get("scaler"):
+            self.scaler.load_state_dict(state["scaler"])
         self.sampler.load_state_dict(state["sampler"])
         _log(f"resumed {self.run_dir} at step {self.step} from {latest.name}", self.dist)
 
@@ -238,7 +264,7 @@ class _Run:
 
             tdist.barrier()
         bar = _bar(cfg.steps, "train", self.progress, initial=self.step)
-        start, last_eval = time.perf_counter(), None
+        start, last_eval, out_of_time = time.perf_counter(), None, False
         window = {"loss": 0.0, "n": 0, "data": 0.0, "compute": 0.0, "samples": 0}
         while self.step < cfg.steps:
             epoch, position = divmod(self.sampler_position(), max(len(self.sampler), 1))
@@ -267,7 +293,7 @@ class _Run:
                                     sps=f"{record['samples_per_s']:.1f}")
                     self._record(record)
                     window = {"loss": 0.0, "n": 0, "data": 0.0, "compute": 0.0, "samples": 0}
-                out_of_time = cfg.max_minutes is not None and time.perf_counter() - start > 60 * cfg.max_minutes
+                out_of_time = self._out_of_time(start)
                 done = self.step >= cfg.steps or out_of_time
                 if self.step % cfg.eval.every == 0 or done:
                     last_eval = self._evaluate()
@@ -276,7 +302,7 @@ class _Run:
                 t_data = time.perf_counter()
                 if done:
                     break
-            if cfg.max_minutes is not None and time.perf_counter() - start > 60 * cfg.max_minutes:
+            if self.step < cfg.steps and out_of_time:
                 _log(f"stopping at step {self.step}: max_minutes {cfg.max_minutes:g} reached", self.dist)
                 break
         bar.close()
@@ -284,6 +310,19 @@ class _Run:
             save_weights(self.model, self.run_dir / "last.safetensors")
             self._plot()
         return {"step": self.step, "best": self.best, "eval": last_eval}
+
+    def _out_of_time(self, start: float) -> bool:
+        """Whether max_minutes has passed; under DDP rank 0's clock decides for every rank."""
+        if self.cfg.max_minutes is None:
+            return False
+        late = time.perf_counter() - start > 60 * self.cfg.max_minutes
+        if self.dist.distributed:
+            import torch.distributed as tdist
+
+            flag = torch.tensor([float(late)], device=self.device if self.device.type == "cuda" else "cpu")
+            tdist.broadcast(flag, src=0)
+            late = bool(flag.item())
+        return late
 
     def sampler_position(self) -> int:
         """Batches consumed so far in this run, over all epochs (the sampler's global position)."""
@@ -346,7 +385,8 @@ class _Run:
             return
         epoch, position = divmod(self.sampler_position(), max(len(self.sampler), 1))
         sampler = {**self.sampler.state_dict(consumed=0), "epoch": epoch, "position": position}
-        state = {"step": self.step, "best": self.best, "sampler": sampler}
+        state = {"step": self.step, "best": self.best, "sampler": sampler,
+                 "scaler": self.scaler.state_dict() if self.scaler.is_enabled() else {}}
         save_checkpoint(self.run_dir, self.step, self.model, self.optimizer, self.scheduler, state,
                         keep_last=self.cfg.checkpoint.keep_last)
 

@@ -249,7 +249,7 @@ class TimePillars(PillarGeometry, nn.Module):
             with torch.no_grad():  # one scan at a time: the warm-up's peak memory is one pass, whatever k
                 for t in range(warm):
                     state = self._recur_all(points[t:t + 1], masks[t:t + 1], steps[t:t + 1], state, b)[0][-1]
-        aux = with_aux and self.aux_head is not None
+        aux = with_aux and self.aux_head is not None and torch.is_grad_enabled()  # inference: no aux work
         hiddens, compensated = self._recur_all(points[warm:], masks[warm:], steps[warm:], state, b, aux)
         decoded = self.dense.decode(torch.cat(hiddens))
         heads = tuple(HeadOutput(c, x) for c, x in zip(decoded.cls_logits.split(b), decoded.box.split(b),
@@ -267,7 +267,7 @@ class TimePillars(PillarGeometry, nn.Module):
 
     def _one_frame(self, points: list[torch.Tensor], steps: list[torch.Tensor | None], b: int) -> bool:
         """Whether a preprocessing sequence is one window already in the key frame (as `prepare` gives it)."""
-        return len(points) <= self.num_scans and all(t is None or torch.equal(t, identity_transform6(b))
+        return len(points) <= self.num_scans and all(t is None or torch.equal(t, identity_transform6(b, t.device))
                                                      for t in steps[1:])
 
     def _window_sequence(self, points: list[torch.Tensor], masks: list[torch.Tensor],

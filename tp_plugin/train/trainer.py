@@ -163,6 +163,7 @@ class _Run:
         except ValueError as exc:
             raise TrainError(str(exc)) from None
         self.frozen_bn = frozen_norms(self.model, self.frozen)
+        self._prewarm()  # with every core, before the class statistics read the first frames
         self.stats = self._class_stats(resume)
         self.class_weights = class_weights(self.stats["frequencies"], cfg.loss.class_weight_power).to(self.device)
         self.model.to(self.device)
@@ -258,7 +259,6 @@ class _Run:
     # -- the loop ---------------------------------------------------------------------------------
     def fit(self) -> dict[str, Any]:
         cfg = self.cfg
-        self._prewarm()
         if self.dist.distributed:
             import torch.distributed as tdist
 

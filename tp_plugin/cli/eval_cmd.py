@@ -157,30 +157,18 @@ def _run_model(args: argparse.Namespace) -> tuple[dict, dict]:
 def _build_model(args: argparse.Namespace) -> Any:
     from registry import ConfigError, RegistryError
     from tp_plugin import registries
+    from tp_plugin.models.weights import saved_model_config
 
     registries.load_builtins()
     try:
         reg = registries.MODELS
-        saved = None if args.preset else checkpoint_model_config(args.checkpoint, args.model)
+        saved = None if args.preset else saved_model_config(args.checkpoint, args.model)
         if saved is not None:
             return reg.build(saved)
         cfg = reg.preset_config(args.model, args.preset) if args.preset else reg.default_config(args.model)
         return reg.build(cfg)
     except (RegistryError, ConfigError) as exc:
         raise CLIError(_first_error(exc)) from None
-
-
-def checkpoint_model_config(path: Path | None, model: str) -> dict | None:
-    """The model config a tp-plugin .safetensors file carries, when it is one for `model` (else None)."""
-    if path is None:
-        return None
-    from tp_plugin.models.weights import CheckpointError, read_weights
-
-    try:
-        saved = read_weights(path).config
-    except CheckpointError:
-        return None  # the load reports it with its own message
-    return saved if isinstance(saved, dict) and saved.get("type") == model else None
 
 
 def _build_dataset(args: argparse.Namespace, model: Any) -> Any:

@@ -82,9 +82,9 @@ def run(args: argparse.Namespace) -> int:
     except DestinationError as exc:
         raise CLIError(f"--out: {exc}") from None
     _check_target(target)
-    from .eval_cmd import checkpoint_model_config
+    from tp_plugin.models.weights import saved_model_config
 
-    saved = None if args.preset or args.config else checkpoint_model_config(args.checkpoint, args.model)
+    saved = None if args.preset or args.config else saved_model_config(args.checkpoint, args.model)
     model = registries.MODELS.build(saved if saved is not None else model_config(args.model, args.preset, args.config))
     if args.checkpoint:
         load_checkpoint(model, args.checkpoint)

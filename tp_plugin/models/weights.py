@@ -133,6 +133,20 @@ def read_weights(path: PathLike) -> WeightsFile:
                        {k: v for k, v in meta.items() if not k.startswith(RESERVED_PREFIX)})
 
 
+def saved_model_config(path: PathLike | None, model: str) -> dict[str, Any] | None:
+    """The model config a weights file carries when it is one for the registered model `model`, else None.
+
+    An unreadable file also gives None: the load that follows reports it with its own message.
+    """
+    if path is None:
+        return None
+    try:
+        saved = read_weights(path).config
+    except CheckpointError:
+        return None
+    return saved if isinstance(saved, dict) and saved.get("type") == model else None
+
+
 def load_weights(model: nn.Module, path: PathLike, *, expected_config: Mapping[str, Any] | None = None,
                  strict: bool = True) -> WeightsFile:
     """Load a weights file into `model`, refusing NaN/inf, other names or shapes and a differing config.

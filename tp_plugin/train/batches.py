@@ -80,10 +80,8 @@ class Collator:
         frames = [s.frame for s in samples]
         num_scans = 1 + min(len(f.past) for f in frames)
         rng = np.random.default_rng([s.seed for s in samples])
-        if self.model.state_kind == "hidden":
-            inputs = self.model.prepare(frames, training=True, rng=rng, num_scans=num_scans)
-        else:
-            inputs = self.model.prepare(frames, training=True, rng=rng)
+        # the frames hold exactly the scans the model reads (TrainFrames), so this is its own count
+        inputs = self.model.prepare(frames, training=True, rng=rng, num_scans=num_scans)
         targets = assign_targets([f.boxes for f in frames], self.model.head_grid)
         return TrainBatch(inputs, targets, num_scans, tuple(f.frame_id for f in frames))
 

@@ -23,7 +23,7 @@ def evaluate_model(model: Any, cache: RenderCache, frames: int, score_floor: flo
                    batch_size: int, device: torch.device | str) -> dict[str, Any]:
     """tp eval's JSON contract (NDS, mAP, classes, bins, ...) of `model` on the first `frames` val frames.
 
-    The model is put back in training mode afterwards only by the caller (it is left in eval mode).
+    The model runs in eval mode and gets its training/eval mode back afterwards.
     """
     n = min(frames, len(cache.dataset))
     scans = 1 + cache.dataset.settings.num_past

@@ -161,19 +161,34 @@ class RenderCache:
         return CachedFrame(frame, counts)
 
     def warm(self, indices: Iterable[int], num_scans: int,
-             progress: Callable[[int, int], None] | None = None) -> None:
-        """Render and write whatever is missing for `indices`; progress(done, total) after each frame."""
+             progress: Callable[[int, int], None] | None = None, workers: int = 0) -> None:
+        """Render and write whatever is missing for `indices`; progress(done, total) after each frame.
+
+        workers > 0 renders the frames in that many DataLoader worker processes (progress still comes
+        from this process); 0 renders them here, one after the other.
+        """
         todo = [self._checked_index(i) for i in indices]
         n = self._num_scans(num_scans)
-        for done, index in enumerate(todo, start=1):
-            loader = _FrameLoader(self, index)
-            missing = [back for back in range(n) if not loader.scan_path(back).exists()]
-            if missing or not loader.frame_path.exists():
-                _, rows = loader.boxes()
-                for back in missing:
-                    loader.scan(back, rows)
+        if workers > 0 and todo:
+            from torch.utils.data import DataLoader
+
+            done_frames = DataLoader(_WarmFrames(self, todo, n), batch_size=None, num_workers=workers,
+                                     collate_fn=_identity)
+        else:
+            done_frames = (self._warm_frame(index, n) for index in todo)
+        for done, _ in enumerate(done_frames, start=1):
             if progress is not None:
                 progress(done, len(todo))
+
+    def _warm_frame(self, index: int, num_scans: int) -> int:
+        """Render and write the missing files of one frame (its boxes and its first `num_scans` scans)."""
+        loader = _FrameLoader(self, index)
+        missing = [back for back in range(num_scans) if not loader.scan_path(back).exists()]
+        if missing or not loader.frame_path.exists():
+            _, rows = loader.boxes()
+            for back in missing:
+                loader.scan(back, rows)
+        return index
 
     # -- rendering ------------------------------------------------------------------------------
     def _crop(self, points: np.ndarray) -> np.ndarray:
@@ -188,6 +203,23 @@ class RenderCache:
 
     def __repr__(self) -> str:
         return f"RenderCache({self.folder}, margin={self.margin:g})"
+
+
+class _WarmFrames:
+    """Map-style dataset whose item i renders frame todo[i] into the cache (for `RenderCache.warm` workers)."""
+
+    def __init__(self, cache: RenderCache, todo: list[int], num_scans: int) -> None:
+        self.cache, self.todo, self.num_scans = cache, todo, num_scans
+
+    def __len__(self) -> int:
+        return len(self.todo)
+
+    def __getitem__(self, i: int) -> int:
+        return self.cache._warm_frame(self.todo[i], self.num_scans)
+
+
+def _identity(item: int) -> int:
+    return item
 
 
 class _FrameLoader:

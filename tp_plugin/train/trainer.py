@@ -144,11 +144,12 @@ class _Run:
                                    else cfg.device)
         torch.manual_seed(cfg.seed)
         np.random.seed(cfg.seed % 2**32)
-        self.model = MODELS.build(train_config_dict(cfg)["model"])
+        resolved = train_config_dict(cfg)
+        self.model = MODELS.build(resolved["model"])
         check_detector(self.model, cfg.model.type_name or "")
         self.metrics_file = run_dir / "metrics.jsonl"
-        self.train_ds = DATASETS.build(train_config_dict(cfg)["train_data"])
-        self.val_ds = DATASETS.build(train_config_dict(cfg)["val_data"])
+        self.train_ds = DATASETS.build(resolved["train_data"])
+        self.val_ds = DATASETS.build(resolved["val_data"])
         cache_root = Path(cfg.data.cache_dir) if cfg.data.cache_dir else default_cache_dir()
         self.train_cache = RenderCache(self.train_ds, cache_root, cfg.data.cache_margin)
         self.val_cache = RenderCache(self.val_ds, cache_root, cfg.data.cache_margin)
@@ -164,7 +165,7 @@ class _Run:
             raise TrainError(str(exc)) from None
         self.frozen_bn = frozen_norms(self.model, self.frozen)
         self._prewarm()  # with every core, before the class statistics read the first frames
-        self.stats = self._class_stats(resume)
+        self.stats = self._class_stats()
         self.class_weights = class_weights(self.stats["frequencies"], cfg.loss.class_weight_power).to(self.device)
         self.model.to(self.device)
         self.scaler = torch.amp.GradScaler(enabled=cfg.amp and self.device.type == "cuda")
@@ -199,7 +200,7 @@ class _Run:
         if self.dist.is_main:
             write_text_atomic(self.run_dir / "transfer.json", json.dumps(self.transfer_report, indent=2) + "\n")
 
-    def _class_stats(self, resume: bool) -> dict[str, Any]:
+    def _class_stats(self) -> dict[str, Any]:
         """Class frequencies of the training targets: computed once, stored in the run, reused on resume."""
         path = self.run_dir / "class_stats.json"
         if path.is_file():
@@ -248,12 +249,9 @@ class _Run:
         jobs = [(self.train_cache, len(self.train_ds), scans_read(self.model, self.k_range[1]), "train"),
                 (self.val_cache, min(self.cfg.eval.frames, len(self.val_ds)), 1 + self.val_ds.settings.num_past, "val")]
         for cache, count, scans, name in jobs:
-            warm = torch.utils.data.Subset(_Warm(cache, scans), range(count))
-            loader = torch.utils.data.DataLoader(warm, batch_size=None, num_workers=max(1, os.cpu_count() or 1),
-                                                 collate_fn=_first)
             bar = _bar(count, f"render cache ({name}, {scans} scan{'s' if scans > 1 else ''} a frame)", self.progress)
-            for _ in loader if count else ():
-                bar.update(1)
+            cache.warm(range(count), scans, progress=lambda done, total, bar=bar: bar.update(done - bar.n),
+                       workers=os.cpu_count() or 1)
             bar.close()
 
     # -- the loop ---------------------------------------------------------------------------------
@@ -267,7 +265,7 @@ class _Run:
         start, last_eval, out_of_time = time.perf_counter(), None, False
         window = {"loss": 0.0, "n": 0, "data": 0.0, "compute": 0.0, "samples": 0}
         while self.step < cfg.steps:
-            epoch, position = divmod(self.sampler_position(), max(len(self.sampler), 1))
+            epoch, position = self._epoch_position()
             self.sampler.set_epoch(epoch)
             self.sampler.set_start(position)
             t_data = time.perf_counter()
@@ -324,9 +322,9 @@ class _Run:
             late = bool(flag.item())
         return late
 
-    def sampler_position(self) -> int:
-        """Batches consumed so far in this run, over all epochs (the sampler's global position)."""
-        return self.step
+    def _epoch_position(self) -> tuple[int, int]:
+        """(epoch, batches done in it): every step consumes one batch, so the step says where the sampler is."""
+        return divmod(self.step, max(len(self.sampler), 1))
 
     def _train_step(self, batch: Any) -> dict[str, Any]:
         cfg = self.cfg
@@ -383,7 +381,7 @@ class _Run:
     def _checkpoint(self) -> None:
         if not self.dist.is_main:
             return
-        epoch, position = divmod(self.sampler_position(), max(len(self.sampler), 1))
+        epoch, position = self._epoch_position()
         sampler = {**self.sampler.state_dict(consumed=0), "epoch": epoch, "position": position}
         state = {"step": self.step, "best": self.best, "sampler": sampler,
                  "scaler": self.scaler.state_dict() if self.scaler.is_enabled() else {}}
@@ -396,24 +394,6 @@ class _Run:
         msg = plot_run(self.metrics_file, self.run_dir / "loss_curve.png")
         if msg:
             _log(msg, self.dist)
-
-
-class _Warm(torch.utils.data.Dataset):
-    """Renders frame i's scans into the cache in a DataLoader worker (so the warm-up uses the workers)."""
-
-    def __init__(self, cache: RenderCache, num_scans: int) -> None:
-        self.cache, self.num_scans = cache, num_scans
-
-    def __len__(self) -> int:
-        return len(self.cache.dataset)
-
-    def __getitem__(self, index: int) -> int:
-        self.cache.frame(index, self.num_scans)
-        return index
-
-
-def _first(item: Any) -> Any:
-    return item
 
 
 def _bar(total: int, desc: str, enabled: bool, initial: int = 0) -> Any:

@@ -23,6 +23,9 @@ CLASS_COLORS: dict[str, str] = {"Vehicle": "#1f57d6", "VulnerableVehicle": "#d62
 """As in the paper's figure: vehicles blue, vulnerable vehicles (cyclists) red, pedestrians green."""
 
 ColorBy = Literal["height", "age"]
+BoxColors = Literal["class", "source"]
+SOURCE_COLORS: dict[str, str] = {"ground truth": "#1a9641", "prediction": "#e6007e"}
+"""Box colours by source (render_bev box_colors="source"): green ground truth, magenta predictions."""
 MAX_RASTER_CELLS = 4000
 """Raster cells along the longer side of the view, at most (the figure is about 1,500 pixels wide)."""
 MAX_RINGS = 20
@@ -70,8 +73,13 @@ def render_bev(
     ring_step: float = 25.0,
     min_score: float = 0.0,
     title: str | None = None,
+    box_colors: BoxColors = "class",
 ) -> Path:
-    """Draw a BEV PNG of `key` (and `past`, newest first) with ground-truth and predicted boxes."""
+    """Draw a BEV PNG of `key` (and `past`, newest first) with ground-truth and predicted boxes.
+
+    box_colors "class": one colour per class (ground truth solid, predictions dashed); "source":
+    ground truth green and predictions red, whatever the class.
+    """
     from matplotlib.collections import LineCollection
     from matplotlib.colors import LinearSegmentedColormap
     from matplotlib.figure import Figure
@@ -79,6 +87,8 @@ def render_bev(
 
     if color_by not in ("height", "age"):
         raise ValueError(f"color_by must be 'height' or 'age', got {color_by!r}")
+    if box_colors not in ("class", "source"):
+        raise ValueError(f"box_colors must be 'class' or 'source', got {box_colors!r}")
     finite = bool(np.isfinite([*x_range, *y_range, resolution]).all())
     if not (finite and x_range[0] < x_range[1] and y_range[0] < y_range[1] and resolution > 0):
         raise ValueError(f"bad view: x_range {x_range}, y_range {y_range}, resolution {resolution}")
@@ -113,17 +123,20 @@ def render_bev(
             if not sel.any():
                 continue
             ignored = boxes.ignore[sel] if boxes.score is None else np.zeros(int(sel.sum()), bool)
+            color = CLASS_COLORS[cls] if box_colors == "class" else SOURCE_COLORS[name]
             for mask, ls, alpha in ((~ignored, style, 1.0), (ignored, ":", 0.55)):
                 if mask.any():
-                    ax.add_collection(LineCollection(corners[sel][mask], colors=CLASS_COLORS[cls],
+                    ax.add_collection(LineCollection(corners[sel][mask], colors=color,
                                                      linestyles=ls, linewidths=1.1, alpha=alpha))
             b = boxes.select(sel)
             reach = b.size[:, 0] / 2 + 1.0
             ax.quiver(b.center[:, 0], b.center[:, 1], np.cos(b.yaw) * reach, np.sin(b.yaw) * reach,
-                      color=CLASS_COLORS[cls], angles="xy", scale_units="xy", scale=1.0, width=0.0016,
+                      color=color, angles="xy", scale_units="xy", scale=1.0, width=0.0016,
                       headwidth=4, headlength=4, alpha=0.9)
-        handles.append(Line2D([], [], color="black", ls=style, lw=1.1, label=name))
-    handles += [Line2D([], [], color=c, lw=3, label=n) for n, c in CLASS_COLORS.items()]
+        source_color = "black" if box_colors == "class" else SOURCE_COLORS[name]
+        handles.append(Line2D([], [], color=source_color, ls=style, lw=1.6, label=name))
+    if box_colors == "class":
+        handles += [Line2D([], [], color=c, lw=3, label=n) for n, c in CLASS_COLORS.items()]
     if gt is not None and gt.ignore.any():
         handles.append(Line2D([], [], color="grey", ls=":", lw=1.1, label="ignored (no points)"))
     ax.legend(handles=handles, loc="upper left", fontsize=8, framealpha=0.85)

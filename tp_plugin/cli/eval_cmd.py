@@ -14,7 +14,7 @@ from typing import Any
 from tp_plugin.cli.errors import CLIError, check_output
 
 FILE_ARGS = ("gt", "pred")
-MODEL_ARGS = ("model", "checkpoint", "data")
+MODEL_ARGS = ("model", "checkpoint", "weights", "data")
 
 
 def register(sub: Any) -> None:
@@ -28,11 +28,17 @@ def register(sub: Any) -> None:
     files = p.add_argument_group("box files")
     files.add_argument("--gt", type=Path, metavar="GT.jsonl", help="ground-truth boxes")
     files.add_argument("--pred", type=Path, metavar="PRED.jsonl", help="predicted boxes with scores")
+    files.add_argument("--gt-frames-only", action="store_true",
+                       help="score only the prediction frames the ground truth lists (e.g. the keyframes of a "
+                            "drive; a line {\"frame\": ID} lists a frame without boxes), leave the others out")
     model = p.add_argument_group("model inference")
     model.add_argument("--model", metavar="NAME", help="registered model (see `tp list`)")
     model.add_argument("--preset", metavar="NAME", help="model preset, e.g. tiny or zod-120m")
-    model.add_argument("--checkpoint", type=Path, metavar="FILE",
-                       help="weights to load (.safetensors from tp train or save_weights)")
+    weights = model.add_mutually_exclusive_group()
+    weights.add_argument("--checkpoint", type=Path, metavar="FILE",
+                         help="weights to load (.safetensors from tp train or save_weights)")
+    weights.add_argument("--weights", metavar="NAME",
+                         help="shipped pretrained weights (see `tp weights`); --model and --preset default to theirs")
     model.add_argument("--data", metavar="NAME", help="registered dataset, e.g. synthetic")
     model.add_argument("--data-preset", metavar="NAME", help="dataset preset, e.g. fast for synthetic")
     model.add_argument("--split", default="val", help="dataset split (default val)")
@@ -70,14 +76,20 @@ def run(args: argparse.Namespace) -> int:
     unmatched = [f for f in pred if f not in gt]
     if pred and len(unmatched) == len(pred):
         raise CLIError(f"no prediction frame appears in the ground truth (e.g. {unmatched[0]!r}): wrong files?")
+    left_out = 0
+    if args.gt_frames_only and unmatched:
+        pred, left_out, unmatched = {f: b for f, b in pred.items() if f in gt}, len(unmatched), []
     try:
         result = evaluate(gt, pred, EvalSettings(max_range=args.max_range))
     except ValueError as exc:
         raise CLIError(str(exc)) from None
     print(format_report(result))
     if unmatched:
-        print(f"note: {len(unmatched)} prediction frame(s) have no ground-truth boxes; their predictions "
-              "count as false positives", file=sys.stderr)
+        print(f"note: {len(unmatched)} prediction frame(s) are not in the ground truth; their predictions "
+              "count as false positives (--gt-frames-only leaves them out)", file=sys.stderr)
+    if left_out:
+        print(f"note: --gt-frames-only: {left_out} prediction frame(s) not in the ground truth left out",
+              file=sys.stderr)
     if args.json is not None:
         try:
             write_json(args.json, result)
@@ -114,8 +126,10 @@ def _run_model(args: argparse.Namespace) -> tuple[dict, dict]:
     clash = [f"--{a}" for a in FILE_ARGS if getattr(args, a) is not None]
     if clash:
         raise CLIError(f"{', '.join(clash)} cannot be combined with --model/--checkpoint/--data")
-    missing = [f"--{a}" for a in MODEL_ARGS if getattr(args, a) is None]
-    if missing:
+    if args.weights is not None and args.data is None:
+        raise CLIError("model evaluation with --weights needs --data (missing --data)")
+    missing = [f"--{a}" for a in ("model", "checkpoint", "data") if getattr(args, a) is None]
+    if args.weights is None and missing:
         raise CLIError(f"model evaluation needs --model, --checkpoint and --data (missing {', '.join(missing)})")
     if args.frames < 1 or args.batch_size < 1:
         raise CLIError(f"--frames and --batch-size must be >= 1, got {args.frames} and {args.batch_size}")
@@ -134,13 +148,21 @@ def _run_model(args: argparse.Namespace) -> tuple[dict, dict]:
     if device.type == "cuda" and not torch.cuda.is_available():
         raise CLIError("--device cuda: no CUDA device is available")
 
-    model = _build_model(args)
+    if args.weights is not None:
+        from .weights_cmd import build, resolve
+
+        entry = resolve(args.weights, args.model, args.preset)
+        args.model, args.preset = entry.model, entry.preset
+        model = build(entry)
+    else:
+        model = _build_model(args)
     if not supports_inference(model):
         raise CLIError(f"model {args.model!r} does not implement the detector contract: tp eval cannot run it")
-    try:
-        load_weights(model, args.checkpoint)
-    except CheckpointError as exc:
-        raise CLIError(str(exc)) from None
+    if args.weights is None:
+        try:
+            load_weights(model, args.checkpoint)
+        except CheckpointError as exc:
+            raise CLIError(str(exc)) from None
     dataset = _build_dataset(args, model)
     count = min(args.frames, len(dataset))
     print(f"running {args.model}{'/' + args.preset if args.preset else ''} on {count} {args.data} "

@@ -22,8 +22,11 @@ def register(sub: Any) -> None:
     src = p.add_mutually_exclusive_group()
     src.add_argument("--preset", default=None, help="a named preset, e.g. tiny or zod-120m")
     src.add_argument("--config", default=None, metavar="FILE", help="JSON config of the model ({'type': MODEL, ...})")
-    p.add_argument("--checkpoint", default=None, metavar="FILE",
-                   help="weights to load (.safetensors from tp train or save_weights)")
+    weights = p.add_mutually_exclusive_group()
+    weights.add_argument("--checkpoint", default=None, metavar="FILE",
+                         help="weights to load (.safetensors from tp train or save_weights)")
+    weights.add_argument("--weights", default=None, metavar="NAME",
+                         help="shipped pretrained weights (see `tp weights`); the preset defaults to theirs")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory (written only on a pass)")
     p.add_argument("--target", default=None, help="lint target of dense.onnx (default orin-dla-trt10)")
     p.add_argument("--allow-gpu-fallback", action="store_true",
@@ -63,9 +66,8 @@ def load_checkpoint(model: Any, path: str | Path) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from constraints.errors import LintError, TargetError
     from tp_plugin import registries
-    from tp_plugin.export import DEFAULT_TARGET, OPSET, DestinationError, ExportFailure, export
+    from tp_plugin.export import DEFAULT_TARGET, OPSET, DestinationError
     from tp_plugin.export.staging import check_destination
 
     target = args.target or DEFAULT_TARGET
@@ -82,15 +84,40 @@ def run(args: argparse.Namespace) -> int:
     except DestinationError as exc:
         raise CLIError(f"--out: {exc}") from None
     _check_target(target)
-    from tp_plugin.models.weights import saved_model_config
+    if args.weights is not None:
+        from .weights_cmd import build, resolve
 
-    saved = None if args.preset or args.config else saved_model_config(args.checkpoint, args.model)
-    model = registries.MODELS.build(saved if saved is not None else model_config(args.model, args.preset, args.config))
-    if args.checkpoint:
-        load_checkpoint(model, args.checkpoint)
+        if args.config is not None:
+            raise CLIError("--weights cannot be combined with --config (the weights' preset gives the config)")
+        entry = resolve(args.weights, args.model, args.preset)
+        args.preset = entry.preset
+        model, checkpoint = build(entry), entry.path
+    else:
+        from tp_plugin.models.weights import saved_model_config
+
+        saved = None if args.preset or args.config else saved_model_config(args.checkpoint, args.model)
+        model = registries.MODELS.build(saved if saved is not None
+                                        else model_config(args.model, args.preset, args.config))
+        checkpoint = args.checkpoint
+        if checkpoint:
+            load_checkpoint(model, checkpoint)
+    result = ship(model, out, target=target, allow_gpu_fallback=args.allow_gpu_fallback, preset=args.preset,
+                  opset=opset, checkpoint=checkpoint, weights=args.weights)
+    print(format_result(result, args.model, args.preset))
+    return 0
+
+
+def ship(model: Any, out: str | Path, *, target: str | None = None, allow_gpu_fallback: bool = False,
+         preset: str | None = None, opset: int | None = None, checkpoint: str | Path | None = None,
+         weights: str | None = None) -> Any:
+    """export() through the ship gate, its refusals as CLIError: exit 1 on a lint fail or export failure."""
+    from constraints.errors import LintError, TargetError
+    from tp_plugin.export import DEFAULT_TARGET, OPSET, DestinationError, ExportFailure, export
+
+    target = target or DEFAULT_TARGET
     try:
-        result = export(model, out, target=target, allow_gpu_fallback=args.allow_gpu_fallback,
-                        preset=args.preset, opset=opset, checkpoint=args.checkpoint)
+        return export(model, out, target=target, allow_gpu_fallback=allow_gpu_fallback, preset=preset,
+                      opset=OPSET if opset is None else opset, checkpoint=checkpoint, weights=weights)
     except LintError as exc:
         print(exc.report.to_text())
         raise CLIError(f"refused: dense.onnx fails {target} ({exc.report.counts()['error']} error(s)); "
@@ -99,8 +126,6 @@ def run(args: argparse.Namespace) -> int:
         raise CLIError(str(exc)) from None
     except ExportFailure as exc:
         raise CLIError(str(exc), code=1) from None
-    print(format_result(result, args.model, args.preset))
-    return 0
 
 
 def _check_target(target: str) -> None:
@@ -121,7 +146,8 @@ def format_result(result: Any, name: str, preset: str | None) -> str:
         return ", ".join(f"{t['name']} {tuple(t['shape'])}" for t in specs)
 
     m = result.manifest
-    lines = [f"exported {name}{f' (preset {preset})' if preset else ''} to {result.directory}"]
+    weights = f" with weights {m['weights']}" if m.get("weights") else ""
+    lines = [f"exported {name}{f' (preset {preset})' if preset else ''}{weights} to {result.directory}"]
     for file, spec in m["graphs"].items():
         size = m["files"][file]["bytes"] / 1e6
         lines.append(f"  {file:<13} {io(spec['inputs'])} -> {io(spec['outputs'])}  [{size:.1f} MB, "

@@ -12,6 +12,7 @@ from .errors import CLIError
 
 COMMANDS = (
     "list_cmd",
+    "weights_cmd",
     "show",
     "build",
     "train_cmd",
@@ -19,6 +20,7 @@ COMMANDS = (
     "viz",
     "export_cmd",
     "run_cmd",
+    "data_cmd",
     "demo",
 )
 

@@ -3,6 +3,8 @@
 `--data synthetic` streams a sequence of the synthetic world; `--scans FOLDER` a recorded drive
 (one float32 (N, 4) .npy per scan and a poses.jsonl). Detections go to `--out PRED.jsonl` in
 `tp eval`'s format. Bad scan files and time gaps are reported by name and the run goes on.
+`--weights NAME` without DIR runs shipped weights (exported once into a cache folder); with DIR it
+checks that DIR was exported from them.
 """
 
 from __future__ import annotations
@@ -21,7 +23,11 @@ def register(sub: Any) -> None:
         "run", help="stream scans through an exported model (onnxruntime): per-frame latency, detections",
         description="Runs a `tp export` directory with tp_plugin.runtime.StreamingDetector. The hidden state is "
                     "carried from scan to scan and reset on a sequence break (time gap or pose jump).")
-    p.add_argument("directory", metavar="DIR", help="a `tp export` output directory")
+    p.add_argument("directory", metavar="DIR", nargs="?", default=None,
+                   help="a `tp export` output directory (optional with --weights)")
+    p.add_argument("--weights", default=None, metavar="NAME",
+                   help="shipped pretrained weights (see `tp weights`): with DIR, check that DIR was exported "
+                        "from them; without DIR, export them once into ~/.cache/tp-plugin/exports and run that")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--data", choices=["synthetic"], help="stream a synthetic sequence")
     src.add_argument("--scans", metavar="FOLDER", help="a recorded drive: *.npy scans + poses.jsonl")
@@ -48,7 +54,7 @@ def register(sub: Any) -> None:
     p.set_defaults(func=run)
 
 
-def _detector(args: argparse.Namespace) -> Any:
+def _detector(args: argparse.Namespace, directory: str) -> Any:
     from pydantic import ValidationError
 
     from tp_plugin.export.manifest import ManifestError
@@ -67,7 +73,7 @@ def _detector(args: argparse.Namespace) -> Any:
     if args.threads is not None and args.threads < 1:
         raise CLIError(f"--threads must be >= 1, got {args.threads}")
     try:
-        return StreamingDetector(args.directory, breaks=breaks, postprocess=post, threads=args.threads)
+        return StreamingDetector(directory, breaks=breaks, postprocess=post, threads=args.threads)
     except ManifestError as exc:
         raise CLIError(str(exc)) from None
 
@@ -105,30 +111,62 @@ def _synthetic(args: argparse.Namespace, detector: Any) -> Iterator[tuple[str, A
         yield f"{seq.sequence_id}-{k:04d}", scan, boxes, False
 
 
-def _drive_stream(drive: Any) -> Iterator[tuple[str, Any, Any, bool]]:
-    for item in drive.scans(on_issue=lambda issue: _warn(str(issue))):
+def _drive_stream(drive: Any, warn: _Warnings) -> Iterator[tuple[str, Any, Any, bool]]:
+    for item in drive.scans(on_issue=lambda issue: warn(str(issue))):
         yield item.frame_id, item.scan, None, item.after_gap
 
 
-def _warn(message: str) -> None:
-    print(f"tp run: warning: {message}", file=sys.stderr)
+class _Warnings:
+    """Warnings on stderr; with --quiet the first QUIET_SHOWN, then only a count at the end."""
+
+    QUIET_SHOWN = 3
+
+    def __init__(self, quiet: bool) -> None:
+        self.quiet, self.count = quiet, 0
+
+    def __call__(self, message: str) -> None:
+        self.count += 1
+        if not self.quiet or self.count <= self.QUIET_SHOWN:
+            print(f"tp run: warning: {message}", file=sys.stderr)
+
+    def close(self) -> None:
+        hidden = self.count - self.QUIET_SHOWN
+        if self.quiet and hidden > 0:
+            print(f"tp run: warning: {hidden} more warning(s) not shown (--quiet)", file=sys.stderr)
+
+
+def _directory(args: argparse.Namespace) -> str:
+    """DIR, checked against --weights when both are given, or the cached export of --weights."""
+    if args.weights is None:
+        return args.directory
+    from .weights_cmd import cached_export, check_exported_from, resolve
+
+    entry = resolve(args.weights)
+    if args.directory is None:
+        return str(cached_export(entry))
+    check_exported_from(args.directory, entry)
+    return args.directory
 
 
 def run(args: argparse.Namespace) -> int:
     from tp_plugin.eval.jsonl import write_boxes_jsonl
 
+    if args.directory is None and args.weights is None:
+        raise CLIError("give DIR (a `tp export` directory) or --weights NAME (shipped weights, see `tp weights`)")
     out = None if args.out is None else check_output(args.out, "--out")
     gt_out = None if args.gt is None else check_output(args.gt, "--gt")
     if gt_out is not None and args.data is None:
         raise CLIError("--gt needs --data synthetic (recorded drives have no labels)")
     if args.data is not None and (args.sensor_height is not None or args.extrinsic is not None):
         raise CLIError("--sensor-height/--extrinsic apply to --scans recordings only")
+    drive = None if args.data else _drive(args)  # bad --scans input fails before the model loads
+    directory = _directory(args)  # may export --weights once (torch with all its threads)
     import torch
 
     torch.set_num_threads(1)  # torch only decodes here; its spinning pool would slow onnxruntime's threads
-    drive = None if args.data else _drive(args)  # bad --scans input fails before the model loads
-    detector = _detector(args)
-    stream = _synthetic(args, detector) if drive is None else _drive_stream(drive)
+    detector = _detector(args, directory)
+    warn = _Warnings(args.quiet)
+    stream = _synthetic(args, detector) if drive is None else _drive_stream(drive, warn)
     predictions, truth, totals, resets = {}, {}, [], 0
     for name, scan, gt, after_gap in stream:
         boxes = detector.step(scan, force_reset="after a gap in the recording" if after_gap else None)
@@ -139,9 +177,10 @@ def run(args: argparse.Namespace) -> int:
         totals.append(info.latency_ms["total"])
         resets += info.reset
         if info.reset and info.index > 0:
-            _warn(f"{name}: state reset ({info.reason})")
+            warn(f"{name}: state reset ({info.reason})")
         if not args.quiet:
             print(format_step(name, info))
+    warn.close()
     if not totals:
         raise CLIError(f"{args.scans}: no usable scans")
     print(format_summary(detector, totals, resets, sum(len(b) for b in predictions.values())))

@@ -3,8 +3,10 @@
 A line is ``{"frame": str, "class": one of CLASS_NAMES, "x", "y", "z", "length", "width",
 "height", "yaw", "score"}`` in the ego frame (x forward, y left, z up; metres; yaw in radians).
 ``score`` (in [0, 1]) is required in predictions and not allowed in ground truth; ground truth may
-carry ``"ignore": true``. Blank lines are skipped. Any other problem raises JsonlError naming the
-file and line.
+carry ``"ignore": true``. A line holding only ``{"frame": str}`` lists a frame without boxes: the
+frame is annotated (or was run) and has none, so it reads as an empty Boxes, merged with any box
+lines of the same frame; the writer emits such a line for every frame with zero boxes. Blank lines
+are skipped. Any other problem raises JsonlError naming the file and line.
 """
 
 from __future__ import annotations
@@ -46,7 +48,9 @@ def read_boxes_jsonl(path: str | os.PathLike[str], kind: Kind) -> dict[str, Boxe
                 if not line.strip():
                     continue
                 frame, row = _parse_line(line, kind, f"{path}:{number}")
-                rows.setdefault(frame, []).append(row)
+                boxes = rows.setdefault(frame, [])
+                if row is not None:
+                    boxes.append(row)
         except UnicodeDecodeError as exc:
             raise JsonlError(f"{path}: not UTF-8 text ({exc.reason})") from None
     return {frame: _to_boxes(r, kind) for frame, r in rows.items()}
@@ -55,11 +59,16 @@ def read_boxes_jsonl(path: str | os.PathLike[str], kind: Kind) -> dict[str, Boxe
 def write_boxes_jsonl(path: str | os.PathLike[str], frames: Mapping[str, Boxes]) -> int:
     """Write boxes atomically (temp file + rename); predictions are the Boxes with scores.
 
-    Returns the number of lines written.
+    A frame with zero boxes is written as a frame-only line, so it reads back as an empty frame.
+    Returns the number of boxes written (frame-only lines are not counted).
     """
-    lines = [json.dumps(record) for frame, boxes in frames.items() for record in frame_records(str(frame), boxes)]
+    lines, count = [], 0
+    for frame, boxes in frames.items():
+        records = frame_records(str(frame), boxes) or [{"frame": str(frame)}]
+        lines.extend(json.dumps(record) for record in records)
+        count += len(boxes)
     write_text_atomic(path, "".join(line + "\n" for line in lines))
-    return len(lines)
+    return count
 
 
 def frame_records(frame: str, boxes: Boxes) -> list[dict[str, Any]]:
@@ -83,7 +92,8 @@ def frame_records(frame: str, boxes: Boxes) -> list[dict[str, Any]]:
     return records
 
 
-def _parse_line(line: str, kind: Kind, where: str) -> tuple[str, tuple[Any, ...]]:
+def _parse_line(line: str, kind: Kind, where: str) -> tuple[str, tuple[Any, ...] | None]:
+    """(frame id, box row), or (frame id, None) for a frame-only line."""
     try:
         obj = json.loads(line, object_pairs_hook=_unique_keys)
     except json.JSONDecodeError as exc:
@@ -92,6 +102,8 @@ def _parse_line(line: str, kind: Kind, where: str) -> tuple[str, tuple[Any, ...]
         raise JsonlError(f"{where}: key {exc.args[0]!r} appears twice") from None
     if not isinstance(obj, dict):
         raise JsonlError(f"{where}: expected a JSON object, got {type(obj).__name__}")
+    if set(obj) == {"frame"}:
+        return _frame_id(obj["frame"], where), None
     allowed = {"frame", "class", *NUMBER_KEYS, "score" if kind == "pred" else "ignore"}
     required = {"frame", "class", *NUMBER_KEYS} | ({"score"} if kind == "pred" else set())
     missing = [k for k in ("frame", "class", *NUMBER_KEYS, "score") if k in required and k not in obj]
@@ -103,9 +115,7 @@ def _parse_line(line: str, kind: Kind, where: str) -> tuple[str, tuple[Any, ...]
             " (ignore is for ground truth only)" if "ignore" in unknown else "")
         raise JsonlError(f"{where}: unknown key(s) {', '.join(unknown)}{hint}; "
                          f"allowed: {', '.join(sorted(allowed))}")
-    frame = obj["frame"]
-    if not isinstance(frame, str) or not frame:
-        raise JsonlError(f"{where}: 'frame' must be a non-empty string, got {frame!r}")
+    frame = _frame_id(obj["frame"], where)
     name = obj["class"]
     if name not in CLASS_NAMES:
         raise JsonlError(f"{where}: unknown class {name!r}; valid classes: {', '.join(CLASS_NAMES)}")
@@ -123,6 +133,12 @@ def _parse_line(line: str, kind: Kind, where: str) -> tuple[str, tuple[Any, ...]
         if not isinstance(extra, bool):
             raise JsonlError(f"{where}: 'ignore' must be true or false, got {extra!r}")
     return frame, (CLASS_NAMES.index(name), *numbers, extra)
+
+
+def _frame_id(frame: Any, where: str) -> str:
+    if not isinstance(frame, str) or not frame:
+        raise JsonlError(f"{where}: 'frame' must be a non-empty string, got {frame!r}")
+    return frame
 
 
 class _DuplicateKey(Exception):

@@ -119,12 +119,14 @@ def export(
     preset: str | None = None,
     opset: int = OPSET,
     checkpoint: str | os.PathLike[str] | None = None,
+    weights: str | None = None,
 ) -> ExportResult:
     """Export `model` to `out` if its dense graph passes `target`; raise constraints.LintError if not.
 
-    `preset` and `checkpoint` are recorded in the manifest (the checkpoint must already be loaded
-    into `model`). Raises DestinationError (staging) before any work if `out` cannot be written,
-    and ExportFailure if torch.onnx cannot export a graph.
+    `preset`, `checkpoint` and `weights` (the name of the shipped pretrained weights the checkpoint
+    is, see `tp weights`) are recorded in the manifest (the checkpoint must already be loaded into
+    `model`). Raises DestinationError (staging) before any work if `out` cannot be written, and
+    ExportFailure if torch.onnx cannot export a graph.
     """
     from constraints import lint
 
@@ -145,6 +147,7 @@ def export(
             "config": config,
             "checkpoint": None if checkpoint is None else {
                 "file": Path(checkpoint).name, "sha256": sha256_file(checkpoint)},
+            "weights": weights,
             "opset": opset,
             "target": target,
             "allow_gpu_fallback": allow_gpu_fallback,

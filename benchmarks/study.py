@@ -1,0 +1,305 @@
+"""The synthetic long-range study: the paper's Tables 1-4 in miniature, trained with `tp train`'s code.
+
+    python benchmarks/study.py run [--only NAME ...] [--seeds 0 1] [--root runs/study]
+    python benchmarks/study.py report [--root runs/study] [--write-docs docs/study.md]
+    python benchmarks/study.py list
+    python benchmarks/study.py ship [--to tp_plugin/pretrained]
+
+`run` trains every variant (tp_plugin.train.train, the code behind `tp train`) into ROOT/NAME[-sS],
+then evaluates its best-val weights on the **test** split (scene ids disjoint from train and val),
+each TimePillars keyframe streamed warm over its past scans, and writes ROOT/NAME[-sS]/test.json.
+A rerun skips what is done: a variant with test.json is done, one with last.safetensors only
+needs its test evaluation, one with a checkpoint resumes from it. Stop it at any point.
+
+The variants, their budgets and why are in docs/study.md ("Budget"); `list` prints them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # run as a script from a checkout
+    sys.path.insert(0, str(ROOT))
+
+from tp_plugin.atomic import write_text_atomic  # noqa: E402
+
+TEST_FRAMES = 100
+"""Test keyframes (split "test", world seed 0): scene ids disjoint from train and val."""
+
+SCANS = 3
+"""Scans each temporal model sees per keyframe, in training and in evaluation (the paper's Table 3)."""
+
+FREEZE = ("encoder", "dense.backbone.blocks")
+"""Frozen in every TimePillars variant (from the PointPillars weights), as the paper does."""
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One trained model of the study."""
+
+    name: str
+    model: str  # pointpillars | mf_pointpillars | timepillars
+    label: str
+    tables: tuple[str, ...]
+    steps: int
+    max_minutes: float
+    motion: str = "conv"
+    placement: str = "after_backbone"
+    aux: bool = True
+    start: str = "analytic"  # conv motion: "analytic" (exact warp) or "nowarp" (learned from zero)
+    seeds: tuple[int, ...] = (0,)
+    overrides: dict[str, Any] = field(default_factory=dict)
+
+    def run_name(self, seed: int) -> str:
+        return self.name if seed == 0 else f"{self.name}-s{seed}"
+
+
+MAIN_TP_STEPS = 2400  # ~0.75 s a step at batch 2, 3 scans: about 30 minutes, PointPillars' budget
+ABLATION_STEPS = 800  # every ablation row, its own short conv reference included: about 10 minutes
+
+VARIANTS: tuple[Variant, ...] = (
+    # the three main models: `tp train`'s shipped lite-120m configs, 30 minutes of this CPU each
+    Variant("pointpillars", "pointpillars", "PointPillars", ("3", "4"), 5000, 30),
+    Variant("mf_pointpillars", "mf_pointpillars", "MF PointPillars (3 scans)", ("3", "4"), 3000, 30),
+    Variant("timepillars_conv", "timepillars", "TimePillars, conv motion", ("3", "4"), MAIN_TP_STEPS, 40),
+    # ablations at one shorter budget: Table 1 (GRU placement), Table 2 (aux task, warp start), motion rows
+    Variant("abl_conv", "timepillars", "TimePillars conv, aux, analytic start", ("1", "2", "3a"),
+            ABLATION_STEPS, 20),
+    Variant("abl_conv_noaux", "timepillars", "TimePillars conv, no aux, analytic start", ("2",),
+            ABLATION_STEPS, 20, aux=False),
+    Variant("abl_conv_nowarp", "timepillars", "TimePillars conv, aux, no-warp start", ("2",),
+            ABLATION_STEPS, 20, start="nowarp"),
+    Variant("abl_conv_nowarp_noaux", "timepillars", "TimePillars conv, no aux, no-warp start", ("2",),
+            ABLATION_STEPS, 20, aux=False, start="nowarp"),
+    Variant("abl_interpolation", "timepillars", "TimePillars, interpolation", ("3a",),
+            ABLATION_STEPS, 20, motion="interpolation"),
+    Variant("abl_preprocessing", "timepillars", "TimePillars, preprocessing", ("3a",),
+            ABLATION_STEPS, 20, motion="preprocessing"),
+    Variant("abl_before_backbone", "timepillars", "TimePillars conv, GRU before the backbone", ("1",),
+            ABLATION_STEPS, 25, placement="before_backbone"),
+)
+BY_NAME = {v.name: v for v in VARIANTS}
+
+
+def base_config(model: str) -> dict[str, Any]:
+    from tp_plugin.train.config import resolve_config_path
+
+    return json.loads(resolve_config_path(f"{model}-lite-120m").read_text())
+
+
+def timepillars_model(v: Variant) -> dict[str, Any]:
+    """The variant's model config: the lite-120m preset itself for the main conv model."""
+    from tp_plugin.models.detectors.timepillars_config import variant_config
+    from tp_plugin.registries import MODELS, load_builtins
+
+    load_builtins()
+    if (v.motion, v.placement) == ("conv", "after_backbone"):
+        cfg = MODELS.preset_config("timepillars", "lite-120m")
+    else:
+        cfg = variant_config("lite-120m", v.motion, v.placement)
+    if v.motion == "preprocessing":
+        cfg["motion"]["num_scans"] = SCANS
+    if v.motion == "conv":
+        cfg["motion"]["aux_head"] = v.aux
+        if v.start == "nowarp":
+            cfg["motion"]["init_cell_size"] = None
+    return {"type": "timepillars", **cfg}
+
+
+def train_config(v: Variant, seed: int, root: Path) -> dict[str, Any]:
+    """The full `tp train` config of one variant and seed."""
+    cfg = base_config(v.model)
+    cfg.update(steps=v.steps, max_minutes=v.max_minutes, seed=seed)
+    if v.model == "timepillars":
+        cfg["model"] = timepillars_model(v)
+        pp = root / BY_NAME["pointpillars"].run_name(seed) / "best.safetensors"
+        cfg["transfer"] = {"init_from": str(pp), "freeze": list(FREEZE)}
+        # the paper's training step: 2 past scans warm the memory, then the annotated keyframe
+        cfg["cycle"] = {"k_min": SCANS - 1, "k_max": SCANS - 1, "grad_steps": 1}
+        cfg["eval"] = {**cfg.get("eval", {}), "past_scans": SCANS - 1}
+        cfg["schedule"] = {"type": "cosine", "warmup_steps": 100, "min_lr_ratio": 0.01}
+        cfg["eval"]["every"] = max(v.steps // 2, 1)
+        cfg["checkpoint"] = {"every": 200, "keep_last": 3}
+    return json.loads(json.dumps(copy.deepcopy(cfg) | v.overrides))
+
+
+# ---------------------------------------------------------------------------------------------
+# run
+# ---------------------------------------------------------------------------------------------
+def run_variant(v: Variant, seed: int, root: Path, progress: bool) -> dict[str, Any]:
+    from tp_plugin.train import train
+
+    run_dir = root / v.run_name(seed)
+    test_file = run_dir / "test.json"
+    if test_file.is_file():
+        print(f"[study] {v.run_name(seed)}: done ({test_file})", flush=True)
+        return json.loads(test_file.read_text())
+    cfg = train_config(v, seed, root)
+    if not (run_dir / "last.safetensors").is_file():
+        if v.model == "timepillars" and not Path(cfg["transfer"]["init_from"]).is_file():
+            raise SystemExit(f"[study] {v.run_name(seed)} needs {cfg['transfer']['init_from']}: "
+                             "run the pointpillars variant of that seed first")
+        resume = (run_dir / "checkpoints").is_dir() and any((run_dir / "checkpoints").iterdir())
+        print(f"[study] {v.run_name(seed)}: {'resuming' if resume else 'training'} ({v.steps} steps, "
+              f"at most {v.max_minutes:g} min)", flush=True)
+        train(None if resume else cfg, run_dir, resume=resume, progress=progress)
+    result = evaluate_test(run_dir)
+    result["variant"] = {"name": v.name, "seed": seed, "label": v.label, "tables": list(v.tables),
+                         "steps_planned": v.steps, "max_minutes": v.max_minutes}
+    write_text_atomic(test_file, json.dumps(result, indent=2) + "\n")
+    print(f"[study] {v.run_name(seed)}: test NDS {result['NDS']:.3f} mAP {result['mAP']:.3f}", flush=True)
+    return result
+
+
+def evaluate_test(run_dir: Path) -> dict[str, Any]:
+    """The run's best-val weights on the test split; tp eval's JSON plus the training record."""
+    from tp_plugin.models.weights import load_weights
+    from tp_plugin.registries import DATASETS, MODELS, load_builtins
+    from tp_plugin.train.config import train_config_dict, validate_train_config
+    from tp_plugin.train.evaluate import evaluate_model
+    from tp_plugin.train.render_cache import RenderCache
+    from tp_plugin.train.trainer import default_cache_dir
+
+    load_builtins()
+    cfg = validate_train_config(json.loads((run_dir / "config.json").read_text()))
+    resolved = train_config_dict(cfg)
+    model = MODELS.build(resolved["model"])
+    load_weights(model, run_dir / "best.safetensors")
+    model.eval()
+    dataset = DATASETS.build({**resolved["train_data"], "split": "test", "num_frames": TEST_FRAMES})
+    cache = RenderCache(dataset, Path(cfg.data.cache_dir or default_cache_dir()), cfg.data.cache_margin)
+    t0 = time.perf_counter()
+    cache.warm(range(TEST_FRAMES), 1 + dataset.settings.num_past, workers=2)
+    t1 = time.perf_counter()
+    result = evaluate_model(model, cache, TEST_FRAMES, cfg.eval.score_floor, cfg.eval.past_scans,
+                            cfg.eval.batch_size, "cpu")
+    result["test"] = {"frames": TEST_FRAMES, "split": "test", "world_seed": dataset.settings.seed,
+                      "past_scans": cfg.eval.past_scans, "score_floor": cfg.eval.score_floor,
+                      "render_s": round(t1 - t0, 1), "eval_s": round(time.perf_counter() - t1, 1)}
+    result["training"] = training_record(run_dir)
+    return result
+
+
+def training_record(run_dir: Path) -> dict[str, Any]:
+    """Steps, wall time and the best val step, from the run's metrics.jsonl and best.json."""
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    train_rows = [r for r in rows if r.get("kind") == "train"]
+    best = json.loads((run_dir / "best.json").read_text()) if (run_dir / "best.json").is_file() else {}
+    last = train_rows[-1] if train_rows else {}
+    return {"steps": last.get("step"), "elapsed_min": round(last.get("elapsed_s", 0.0) / 60, 1),
+            "step_s_median": median([r["step_s"] for r in train_rows if "step_s" in r]), "best": best}
+
+
+def median(values: list[float]) -> float | None:
+    if not values:
+        return None
+    s = sorted(values)
+    mid = len(s) // 2
+    return s[mid] if len(s) % 2 else 0.5 * (s[mid - 1] + s[mid])
+
+
+# ---------------------------------------------------------------------------------------------
+# ship
+# ---------------------------------------------------------------------------------------------
+SHIPPED = {  # weights name -> (variant, model, summary)
+    "pointpillars-lite-120m-synth-v1": ("pointpillars", "pointpillars",
+                                        "PointPillars lite-120m, one scan, trained 30 min on the synthetic world"),
+    "mf_pointpillars-lite-120m-synth-v1": ("mf_pointpillars", "mf_pointpillars",
+                                           "MF PointPillars lite-120m, 3 motion-compensated scans, synthetic world"),
+    "timepillars-lite-120m-synth-v1": ("timepillars_conv", "timepillars",
+                                       "TimePillars lite-120m, conv motion + aux task, 3 scans, from the PointPillars "
+                                       "weights, synthetic world"),
+}
+MAX_SHIPPED_BYTES = 10 * 1024 * 1024
+
+
+def ship(root: Path, directory: Path) -> int:
+    """Copy the main variants' best weights (seed 0) into the package with their index entries."""
+    import shutil
+
+    from tp_plugin.pretrained_index import entry_for_file, read_index, write_index
+
+    kept = {e.name: e for e in read_index(directory)} if (directory / "index.json").is_file() else {}
+    for name, (variant, model, summary) in SHIPPED.items():
+        run_dir = root / variant
+        test_file = run_dir / "test.json"
+        if not test_file.is_file():
+            print(f"[ship] {name}: {variant} has no test.json yet; skipped")
+            continue
+        src = run_dir / "best.safetensors"
+        if src.stat().st_size > MAX_SHIPPED_BYTES:
+            raise SystemExit(f"[ship] {src} is {src.stat().st_size / 1e6:.1f} MB, over the 10 MB limit")
+        dst = directory / f"{name}.safetensors"
+        tmp = dst.with_suffix(".tmp")
+        shutil.copyfile(src, tmp)
+        tmp.replace(dst)
+        result = json.loads(test_file.read_text())
+        cfg = json.loads((run_dir / "config.json").read_text())
+        test = result["test"]
+        metrics = {k: result[k] for k in ("NDS", "mAP", "mATE", "mASE", "mAOE", "classes", "bins")}
+        kept[name] = entry_for_file(
+            name, model, "lite-120m", dst, summary=summary,
+            command=f"python benchmarks/study.py run --only {variant}",
+            train_config=cfg, metrics=metrics,
+            evaluation={"split": "test", "frames": test["frames"], "past_scans": test["past_scans"],
+                        "score_floor": test["score_floor"], "world_seed": test["world_seed"],
+                        "command": f"python benchmarks/study.py run --only {variant} (writes "
+                                   f"runs/study/{variant}/test.json)",
+                        "training": result["training"]})
+        print(f"[ship] {name}: {dst} ({dst.stat().st_size / 1e6:.2f} MB), test NDS {result['NDS']:.3f} "
+              f"mAP {result['mAP']:.3f}")
+    write_index(directory, list(kept.values()))
+    print(f"[ship] wrote {directory / 'index.json'} ({len(kept)} entries)")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------
+# CLI
+# ---------------------------------------------------------------------------------------------
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    p_run = sub.add_parser("run", help="train and test-evaluate the variants (skips what is done)")
+    p_run.add_argument("--only", nargs="+", choices=sorted(BY_NAME), help="just these variants, in this order")
+    p_run.add_argument("--seeds", nargs="+", type=int, default=None,
+                       help="seeds for the three main variants (default: each variant's own, seed 0)")
+    p_run.add_argument("--no-progress", action="store_true")
+    p_rep = sub.add_parser("report", help="the tables and plots from the finished variants")
+    p_rep.add_argument("--write-docs", type=Path, default=None)
+    p_rep.add_argument("--hz", action="store_true", help="also time onnxruntime frames for the Hz column")
+    sub.add_parser("list", help="the variants and their budgets")
+    p_ship = sub.add_parser("ship", help="copy the main variants' best weights into tp_plugin/pretrained/")
+    p_ship.add_argument("--to", type=Path, default=ROOT / "tp_plugin" / "pretrained")
+    for p in (p_run, p_rep, p_ship):
+        p.add_argument("--root", type=Path, default=ROOT / "runs" / "study")
+    args = parser.parse_args(argv)
+    if args.command == "list":
+        for v in VARIANTS:
+            print(f"{v.name:24s} {v.model:16s} steps {v.steps:5d}  max {v.max_minutes:g} min  tables "
+                  f"{','.join(v.tables)}  {v.label}")
+        return 0
+    if args.command == "ship":
+        return ship(args.root, args.to)
+    if args.command == "run":
+        names = args.only or [v.name for v in VARIANTS]
+        for name in names:
+            v = BY_NAME[name]
+            seeds = args.seeds if (args.seeds and v.tables[:1] == ("3",) and not name.startswith("abl")) else v.seeds
+            for seed in seeds:
+                run_variant(v, seed, args.root, progress=not args.no_progress)
+        return 0
+    from study_report import write_report  # benchmarks/study_report.py
+
+    return write_report(args.root, VARIANTS, args.write_docs, hz=args.hz)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,237 @@
+"""The study's tables and plots, from the variants' test.json files (benchmarks/study.py report).
+
+Tables shaped like the paper's: Table 3 (main models, then the motion variants at the ablation
+budget), Table 1 (GRU placement), Table 2 (auxiliary task and warp start), Table 4 (AP per class
+per distance bin). A variant trained with several seeds shows the mean and, after it, the spread
+(max - min) over its seeds. Plots: docs/study_bins.png (mAP per distance bin per model) and
+docs/study_curves.png (training loss and val NDS against the step).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import platform
+import statistics
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from docs_section import replace_section
+
+from tp_plugin.atomic import write_bytes_atomic, write_text_atomic
+
+CLASSES = ("Vehicle", "VulnerableVehicle", "Pedestrian")
+BINS = ("0-50", "50-100", "100-inf")
+SECTION = "## Results"
+HZ_FILE = "hz.json"
+
+
+def load_results(root: Path, variants: Sequence[Any]) -> dict[str, list[dict[str, Any]]]:
+    """Per variant name, the test.json of each finished seed (seed 0 first)."""
+    out: dict[str, list[dict[str, Any]]] = {}
+    for v in variants:
+        runs = sorted(p for p in root.glob(f"{v.name}*/test.json")
+                      if p.parent.name == v.name or p.parent.name.startswith(f"{v.name}-s"))
+        if runs:
+            out[v.name] = [json.loads(p.read_text()) for p in runs]
+    return out
+
+
+def values(results: list[dict[str, Any]], key: Sequence[str]) -> list[float]:
+    found = []
+    for r in results:
+        x: Any = r
+        for k in key:
+            x = x[k]
+        found.append(float(x))
+    return found
+
+
+def cell(results: list[dict[str, Any]], key: Sequence[str]) -> str:
+    xs = values(results, key)
+    if len(xs) == 1:
+        return f"{xs[0]:.3f}"
+    return f"{statistics.mean(xs):.3f} ± {max(xs) - min(xs):.3f}"
+
+
+def row(label: str, results: list[dict[str, Any]], keys: Sequence[Sequence[str]], extra: Sequence[str] = (),
+        pre: Sequence[str] = ()) -> str:
+    """A table row: label, the `pre` columns, one cell per metric key, then `extra`."""
+    seeds = len(results)
+    name = label if seeds == 1 else f"{label} ({seeds} seeds)"
+    return "| " + " | ".join([name, *pre, *(cell(results, k) for k in keys), *extra]) + " |"
+
+
+def budget(results: list[dict[str, Any]]) -> str:
+    t = results[0]["training"]
+    return f"{t['steps']} / {t['elapsed_min']:g}"
+
+
+SUMMARY = (("NDS",), ("mATE",), ("mASE",), ("mAOE",), ("mAP",))
+SUMMARY_NDS_FIRST = (("NDS",), ("mAP",), ("mATE",), ("mASE",), ("mAOE",))
+PER_CLASS = tuple(("classes", c, "AP") for c in CLASSES)
+
+
+def table3(res: dict[str, list[dict[str, Any]]], labels: dict[str, str], hz: dict[str, Any]) -> list[str]:
+    head = ["| Model | NDS | mATE | mASE | mAOE | mAP | AP Vehicle | AP Vuln. vehicle | AP Pedestrian "
+            "| Hz lite-120m | Hz zod-120m | steps / min |", "|" + " --- |" * 1 + " ---: |" * 11]
+    lines = ["### Table 3: the main models (test split)", "", *head]
+    for name in ("pointpillars", "mf_pointpillars", "timepillars_conv"):
+        if name in res:
+            h = hz.get(labels_model(name), {})
+            lines.append(row(labels[name], res[name], SUMMARY + PER_CLASS,
+                             [_hz(h, "lite-120m"), _hz(h, "zod-120m"), budget(res[name])]))
+    lines += ["", "### Table 3b: TimePillars motion variants at the ablation budget (test split)", "", *head]
+    for name in ("abl_conv", "abl_interpolation", "abl_preprocessing"):
+        if name in res:
+            h = hz.get(name, {})
+            lines.append(row(labels[name], res[name], SUMMARY + PER_CLASS,
+                             [_hz(h, "lite-120m"), _hz(h, "zod-120m"), budget(res[name])]))
+    return lines
+
+
+def labels_model(name: str) -> str:
+    return {"pointpillars": "pointpillars", "mf_pointpillars": "mf_pointpillars"}.get(name, "timepillars")
+
+
+def _hz(h: dict[str, Any], preset: str) -> str:
+    ms = h.get(preset)
+    return "—" if ms is None else f"{1000.0 / ms:.1f}"
+
+
+def small_table(title: str, res: dict[str, list[dict[str, Any]]], labels: dict[str, str], names: Sequence[str],
+                extra_cols: Sequence[str] = (), extra: dict[str, Sequence[str]] | None = None) -> list[str]:
+    lines = [title, "", "| Model | " + "".join(f"{c} | " for c in extra_cols) + "NDS | mAP | mATE | mASE | mAOE "
+             "| steps / min |", "|" + " --- |" * (1 + len(extra_cols)) + " ---: |" * 6]
+    for name in names:
+        if name in res:
+            lines.append(row(labels[name], res[name], SUMMARY_NDS_FIRST, [budget(res[name])],
+                             pre=(extra or {}).get(name, ())))
+    return lines
+
+
+def table4(res: dict[str, list[dict[str, Any]]], labels: dict[str, str]) -> list[str]:
+    cols = [(b, c) for c in CLASSES for b in BINS]
+    lines = ["### Table 4: AP per class and distance bin (test split)", "",
+             "| Model | " + " | ".join(f"{c} {b}" for b, c in cols) + " | mAP 0-50 | mAP 50-100 | mAP 100-inf |",
+             "| --- |" + " ---: |" * (len(cols) + 3)]
+    for name in ("pointpillars", "mf_pointpillars", "timepillars_conv"):
+        if name in res:
+            keys = [("bins", b, c) for b, c in cols]
+            mean_bins = [f"{statistics.mean(bin_map(res[name], b)):.3f}" for b in BINS]
+            lines.append(row(labels[name], res[name], keys, mean_bins))
+    return lines
+
+
+def bin_map(results: list[dict[str, Any]], b: str) -> list[float]:
+    """mAP of one distance bin per seed (mean over the classes)."""
+    return [statistics.mean(float(r["bins"][b][c]) for c in CLASSES) for r in results]
+
+
+def plot_bins(res: dict[str, list[dict[str, Any]]], labels: dict[str, str], out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [n for n in ("pointpillars", "mf_pointpillars", "timepillars_conv", "abl_conv", "abl_interpolation",
+                         "abl_preprocessing", "abl_before_backbone") if n in res]
+    fig, ax = plt.subplots(figsize=(8, 4))
+    width = 0.8 / max(len(names), 1)
+    for i, name in enumerate(names):
+        ys = [statistics.mean(bin_map(res[name], b)) for b in BINS]
+        ax.bar([k + i * width for k in range(len(BINS))], ys, width, label=labels[name])
+    ax.set_xticks([k + 0.4 - width / 2 for k in range(len(BINS))], [f"[{b.replace('-', ', ')})" for b in BINS])
+    ax.set_ylabel("mAP (test split)")
+    ax.set_xlabel("distance bin (m)")
+    ax.legend(fontsize=7)
+    ax.set_title("mAP per distance bin")
+    _save(fig, out)
+
+
+def plot_curves(root: Path, names: Sequence[str], labels: dict[str, str], out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
+    for name in names:
+        path = root / name / "metrics.jsonl"
+        if not path.is_file():
+            continue
+        rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+        tr = [r for r in rows if r.get("kind") == "train"]
+        ev = [r for r in rows if r.get("kind") == "eval"]
+        a.plot([r["step"] for r in tr], [r["loss_mean"] for r in tr], label=labels[name], lw=0.8)
+        b.plot([r["step"] for r in ev], [r["NDS"] for r in ev], marker="o", label=labels[name])
+    a.set_xlabel("step")
+    a.set_ylabel("training loss (mean over 10 steps)")
+    a.set_yscale("log")
+    b.set_xlabel("step")
+    b.set_ylabel("val NDS")
+    b.legend(fontsize=7)
+    _save(fig, out)
+
+
+def _save(fig: Any, out: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    buf = io.BytesIO()
+    fig.tight_layout()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    write_bytes_atomic(out, buf.getvalue())
+
+
+def measure_hz(root: Path, frames: int = 6, threads: int = 2) -> dict[str, Any]:
+    """Median onnxruntime frame (ms) of the three models at lite-120m and zod-120m (bench_runtime.bench)."""
+    from bench_runtime import bench
+
+    hz: dict[str, Any] = {"threads": threads, "frames": frames, "machine": platform.machine()}
+    for model in ("pointpillars", "mf_pointpillars", "timepillars"):
+        hz[model] = {}
+        for preset in ("lite-120m", "zod-120m"):
+            hz[model][preset] = bench(model, preset, frames, threads)["total"]
+    write_text_atomic(root / HZ_FILE, json.dumps(hz, indent=2) + "\n")
+    return hz
+
+
+def write_report(root: Path, variants: Sequence[Any], docs: Path | None, hz: bool = False) -> int:
+    labels = {v.name: v.label for v in variants}
+    res = load_results(root, variants)
+    if not res:
+        print(f"no finished variant under {root} (run `python benchmarks/study.py run` first)")
+        return 1
+    timing = measure_hz(root) if hz else (json.loads((root / HZ_FILE).read_text())
+                                          if (root / HZ_FILE).is_file() else {})
+    blocks = [
+        table3(res, labels, timing),
+        small_table("### Table 1: where the memory sits (ablation budget, test split)", res, labels,
+                    ("abl_before_backbone", "abl_conv"), ("GRU",),
+                    {"abl_before_backbone": ["before backbone"], "abl_conv": ["after backbone"]}),
+        small_table("### Table 2: the auxiliary task and the warp's start (ablation budget, test split)", res,
+                    labels, ("abl_conv_noaux", "abl_conv", "abl_conv_nowarp_noaux", "abl_conv_nowarp"),
+                    ("aux task", "conv start"),
+                    {"abl_conv_noaux": ["", "analytic"], "abl_conv": ["✓", "analytic"],
+                     "abl_conv_nowarp_noaux": ["", "no warp"], "abl_conv_nowarp": ["✓", "no warp"]}),
+        table4(res, labels),
+    ]
+    lines = [SECTION, ""]
+    for block in blocks:
+        lines.extend([*block, ""])
+    docs_dir = (docs.parent if docs else root)
+    plot_bins(res, labels, docs_dir / "study_bins.png")
+    plot_curves(root, [n for n in labels if n in res], labels, docs_dir / "study_curves.png")
+    lines += ["![mAP per distance bin](study_bins.png)", "", "![training curves](study_curves.png)", ""]
+    missing = [n for n in labels if n not in res]
+    if missing:
+        lines += [f"Not finished yet: {', '.join(missing)}.", ""]
+    text = "\n".join(lines)
+    if docs:
+        replace_section(docs, SECTION, text)
+        print(f"wrote {docs} ({SECTION}), {docs_dir / 'study_bins.png'}, {docs_dir / 'study_curves.png'}")
+    else:
+        print(text)
+    return 0

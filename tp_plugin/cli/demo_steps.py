@@ -1,0 +1,209 @@
+"""The six steps of `tp demo` (tp_plugin/cli/demo.py), their printout and the summary files."""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from pathlib import Path
+from typing import Any
+
+from . import demo as d
+from .errors import CLIError
+
+
+class Demo:
+    """One demo run into `out`; `run()` prints each step and returns the exit code."""
+
+    def __init__(self, args: argparse.Namespace, out: Path) -> None:
+        self.args, self.out = args, out
+        self.seconds: dict[str, float] = {}
+
+    def _step(self, number: int, text: str) -> float:
+        print(f"[{number}/6] {text}", flush=True)
+        return time.perf_counter()
+
+    def _done(self, name: str, t0: float) -> None:
+        self.seconds[name] = time.perf_counter() - t0
+        print(f"      done in {self.seconds[name]:.1f} s", flush=True)
+
+    def run(self) -> int:
+        import torch
+
+        # torch only builds, checks and runs the baseline here; its spinning OpenMP pool would fight
+        # onnxruntime's threads for the cores on a small machine
+        torch.set_num_threads(1)
+        start = time.perf_counter()
+        args, out = self.args, self.out
+
+        t0 = self._step(1, f"loading the shipped weights {args.weights} and {d.BASELINE} (sha256 checked)")
+        entry, model = d.load(args.weights, "timepillars")
+        base_entry, baseline = d.load(d.BASELINE, "pointpillars")
+        params = sum(p.numel() for p in model.parameters())
+        g = model.grid
+        print(f"      TimePillars {entry.preset}: {params:,} parameters, pillar grid {g.nx} x {g.ny} at "
+              f"{g.cell_size} m, memory {model.head_grid.nx} x {model.head_grid.ny}; test split NDS "
+              f"{entry.metrics['NDS']:.3f} mAP {entry.metrics['mAP']:.3f} (documented, `tp weights`)")
+        self._done("load", t0)
+
+        t0 = self._step(2, f"rendering a synthetic val drive: {args.frames} scenes, each a keyframe after its "
+                           f"{d.SCANS - 1} past scans (128-beam LiDAR)")
+        frames = d.val_drive(entry, args.frames, args.seed)
+        points = statistics.median(len(f.key.points) for f in frames)
+        boxes = sum(int((~f.boxes.ignore).sum()) for f in frames)
+        print(f"      {len(frames) * d.SCANS} scans, ~{points:,.0f} points per scan, {boxes} annotated objects "
+              f"in {len(frames)} keyframes")
+        self._done("render", t0)
+
+        result, lint_text = self._export(model, entry)
+        parity = self._parity(model, result.directory)
+        rows, predictions, gt, runtime_ms = self._score(result.directory, frames, baseline)
+        png = self._picture(frames, gt, predictions, entry)
+
+        from tp_plugin.eval.jsonl import write_boxes_jsonl
+
+        write_boxes_jsonl(out / "predictions.jsonl", predictions["TimePillars"])
+        write_boxes_jsonl(out / "predictions_pointpillars.jsonl", predictions["PointPillars"])
+        write_boxes_jsonl(out / "ground_truth.jsonl", gt)
+        total = time.perf_counter() - start
+        summary = {
+            "model": "timepillars", "preset": entry.preset, "weights": entry.name, "sha256": entry.sha256,
+            "baseline": {"weights": base_entry.name, "sha256": base_entry.sha256}, "parameters": params,
+            "drive": {"split": "val", "seed": args.seed, "scenes": len(frames), "scans_per_scene": d.SCANS,
+                      "points_per_scan": int(points), "annotated_objects": boxes},
+            "export": {"directory": str(result.directory), "target": d.TARGET, "verdict": result.report.verdict,
+                       "counts": result.report.counts(), "dla_share": result.report.summary.get("dla_share"),
+                       "files": result.manifest["files"]},
+            "parity": {"passed": parity.passed, "tolerance": parity.tolerance, "steps": parity.steps,
+                       "worst_relative": parity.worst.relative,
+                       "worst_at": f"{parity.worst.case} / {parity.worst.output}",
+                       "outputs_compared": len(parity.checks)},
+            "runtime": {"median_ms": statistics.median(runtime_ms[1:]), "first_frame_ms": runtime_ms[0]},
+            "metrics": {name: {"NDS": r["NDS"], "mAP": r["mAP"], "mAP_by_bin": d.bin_maps(r), "full": r}
+                        for name, r in rows.items()},
+            "documented_test_metrics": {"TimePillars": {"NDS": entry.metrics["NDS"], "mAP": entry.metrics["mAP"]},
+                                        "PointPillars": {"NDS": base_entry.metrics["NDS"],
+                                                         "mAP": base_entry.metrics["mAP"]}},
+            "files": {name: str(out / name) for name in d.OUTPUTS},
+            "seconds": {**self.seconds, "total": total},
+        }
+        from tp_plugin.export.manifest import write_json_atomic
+
+        write_json_atomic(out / "summary.json", summary)
+        _write_text(out / "summary.md", summary_markdown(summary, lint_text, parity.to_text()))
+        tp = rows["TimePillars"]
+        print(f"\nTimePillars {entry.preset} ({entry.name}): dense.onnx passes {d.TARGET} lint "
+              f"({result.report.counts()['error']} errors), onnxruntime parity "
+              f"{'ok' if parity.passed else 'FAILED'} (worst {parity.worst.relative:.1e} relative); on the drive NDS "
+              f"{tp['NDS']:.3f}, mAP {tp['mAP']:.3f} (PointPillars {rows['PointPillars']['mAP']:.3f}); "
+              f"{summary['runtime']['median_ms']:.0f} ms per scan on onnxruntime; {total:.0f} s in all.")
+        print(f"wrote to {out}/:")
+        for name, what in (("export/", "encoder.onnx, dense.onnx, manifest.json (the shipped model)"),
+                           ("bev.png", "BEV picture: points, ground truth (green), detections (magenta)"),
+                           ("predictions.jsonl", "TimePillars detections of every keyframe (tp eval format)"),
+                           ("predictions_pointpillars.jsonl", "PointPillars detections, the same keyframes"),
+                           ("ground_truth.jsonl", "the synthetic ground truth (tp eval --gt ... --pred ...)"),
+                           ("lint_dense.txt", "the linter's report of dense.onnx"),
+                           ("summary.md", "this summary (also summary.json)")):
+            print(f"  {name:<31} {what}")
+        print(f"  (picture: {png})")
+        if not parity.passed:
+            raise CLIError(f"onnxruntime and torch disagree: {parity.to_text()}", code=1)
+        return 0
+
+    def _export(self, model: Any, entry: Any) -> tuple[Any, str]:
+        from constraints.errors import LintError
+        from tp_plugin.export import export
+
+        t0 = self._step(3, f"exporting encoder.onnx + dense.onnx and linting dense.onnx for {d.TARGET}")
+        try:
+            result = export(model, self.out / "export", target=d.TARGET, preset=entry.preset,
+                            checkpoint=entry.path)
+        except LintError as exc:
+            print(exc.report.to_text())
+            raise CLIError(f"the ship gate refused timepillars: dense.onnx fails {d.TARGET}", code=1) from None
+        lint_text = result.report.to_text()
+        _write_text(self.out / "lint_dense.txt", lint_text + "\n")
+        print("      " + lint_text.splitlines()[0])
+        self._done("export", t0)
+        return result, lint_text
+
+    def _parity(self, model: Any, directory: Path) -> Any:
+        from tp_plugin.export import check_parity
+
+        t0 = self._step(4, "checking onnxruntime against torch (fresh random inputs + a 10-scan stream, "
+                           "state carried)")
+        parity = check_parity(model, directory, threads=self.args.threads)
+        print("      " + parity.to_text())
+        self._done("parity", t0)
+        return parity
+
+    def _score(self, directory: Path, frames: list[Any], baseline: Any) -> tuple[dict, dict, dict, list[float]]:
+        from tp_plugin.eval.inference import predict_frames
+        from tp_plugin.postprocess import PostprocessConfig
+        from tp_plugin.runtime import StreamingDetector
+
+        t0 = self._step(5, "streaming the drive through the exported TimePillars (onnxruntime, state reset "
+                           "between scenes), PointPillars in torch, scoring both")
+        post = PostprocessConfig(score_threshold=d.SCORE_FLOOR)
+        detector = StreamingDetector(directory, threads=self.args.threads, postprocess=post)
+        tp_pred, ms = d.stream_runtime(detector, frames)
+        gt, pp_pred = predict_frames(baseline, frames, post, past_scans=0)
+        rows = {"TimePillars": d.score(gt, tp_pred), "PointPillars": d.score(gt, pp_pred)}
+        print(f"      median {statistics.median(ms[1:]):.0f} ms per scan (first {ms[0]:.0f} ms); "
+              f"{sum(len(b) for b in tp_pred.values())} TimePillars detections above {d.SCORE_FLOOR}")
+        print("\n".join(d.metrics_table(rows)))
+        self._done("score", t0)
+        return rows, {"TimePillars": tp_pred, "PointPillars": pp_pred}, gt, ms
+
+    def _picture(self, frames: list[Any], gt: dict, predictions: dict, entry: Any) -> Path:
+        from tp_plugin.viz import render_bev
+
+        t0 = self._step(6, "drawing the keyframe with the most far objects in bird's-eye view")
+        k = d.far_keyframe(frames)
+        frame = frames[k]
+        pred = predictions["TimePillars"][frame.frame_id]
+        png = render_bev(self.out / "bev.png", frame.key, frame.past, gt=frame.boxes, pred=pred,
+                         x_range=(-2.0, 120.0), y_range=(-40.0, 40.0), resolution=0.1, ring_step=25.0,
+                         min_score=d.SHOW_SCORE, box_colors="source",
+                         title=f"tp demo: TimePillars {entry.preset} ({entry.name}), {frame.frame_id}, "
+                               f"detections >= {d.SHOW_SCORE}")
+        self._done("png", t0)
+        return png
+
+
+def summary_markdown(s: dict[str, Any], lint_text: str, parity_text: str) -> str:
+    sec = s["seconds"]
+    rows = [f"| {name} | {m['NDS']:.3f} | {m['mAP']:.3f} | "
+            + " | ".join("-" if v is None else f"{v:.3f}" for v in m["mAP_by_bin"].values()) + " |"
+            for name, m in s["metrics"].items()]
+    bins = list(next(iter(s["metrics"].values()))["mAP_by_bin"])
+    return "\n".join([
+        f"# tp demo: {s['model']} ({s['preset']})",
+        "",
+        f"- weights: `{s['weights']}` (sha256 {s['sha256'][:12]}), {s['parameters']:,} parameters; baseline "
+        f"`{s['baseline']['weights']}`",
+        f"- drive: {s['drive']['scenes']} synthetic val scenes (seed {s['drive']['seed']}), each a keyframe after "
+        f"{s['drive']['scans_per_scene'] - 1} past scans, ~{s['drive']['points_per_scan']:,} points per scan",
+        f"- export: `{s['export']['directory']}`; lint {s['export']['target']}: {lint_text.splitlines()[0]}",
+        f"- parity: {parity_text}",
+        f"- onnxruntime streaming: {s['runtime']['median_ms']:.0f} ms per scan",
+        "",
+        "| model | NDS | mAP | " + " | ".join(f"mAP {b} m" for b in bins) + " |",
+        "| --- | ---: | ---: |" + " ---: |" * len(bins),
+        *rows,
+        "",
+        f"- time: {sec['total']:.0f} s (" + ", ".join(f"{k} {v:.1f}" for k, v in sec.items() if k != "total") + ")",
+        "",
+        "Files: " + ", ".join(f"`{Path(p).name}`" for p in s["files"].values()),
+        "",
+        "Next: `tp eval --gt ground_truth.jsonl --pred predictions.jsonl`, `tp weights`, "
+        "`tp-lint export/dense.onnx`.",
+        "",
+    ])
+
+
+def _write_text(path: Path, text: str) -> None:
+    from tp_plugin.atomic import write_text_atomic
+
+    write_text_atomic(path, text)

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import shutil
 import sys
 import time
 from dataclasses import dataclass, field
@@ -70,21 +71,22 @@ VARIANTS: tuple[Variant, ...] = (
     Variant("pointpillars", "pointpillars", "PointPillars", ("3", "4"), 5000, 30),
     Variant("mf_pointpillars", "mf_pointpillars", "MF PointPillars (3 scans)", ("3", "4"), 3000, 30),
     Variant("timepillars_conv", "timepillars", "TimePillars, conv motion", ("3", "4"), MAIN_TP_STEPS, 40),
-    # ablations at one shorter budget: Table 1 (GRU placement), Table 2 (aux task, warp start), motion rows
-    Variant("abl_conv", "timepillars", "TimePillars conv, aux, analytic start", ("1", "2", "3a"),
+    # ablations at one shorter budget, in the order they run: Table 2 (aux task), Table 1 (GRU placement),
+    # the motion rows of Table 3b, then Table 2's no-warp starts
+    Variant("abl_conv", "timepillars", "TimePillars conv, aux, analytic start", ("1", "2", "3b"),
             ABLATION_STEPS, 20),
     Variant("abl_conv_noaux", "timepillars", "TimePillars conv, no aux, analytic start", ("2",),
             ABLATION_STEPS, 20, aux=False),
+    Variant("abl_before_backbone", "timepillars", "TimePillars conv, GRU before the backbone", ("1",),
+            ABLATION_STEPS, 25, placement="before_backbone"),
+    Variant("abl_interpolation", "timepillars", "TimePillars, interpolation", ("3b",),
+            ABLATION_STEPS, 20, motion="interpolation"),
+    Variant("abl_preprocessing", "timepillars", "TimePillars, preprocessing", ("3b",),
+            ABLATION_STEPS, 20, motion="preprocessing"),
     Variant("abl_conv_nowarp", "timepillars", "TimePillars conv, aux, no-warp start", ("2",),
             ABLATION_STEPS, 20, start="nowarp"),
     Variant("abl_conv_nowarp_noaux", "timepillars", "TimePillars conv, no aux, no-warp start", ("2",),
             ABLATION_STEPS, 20, aux=False, start="nowarp"),
-    Variant("abl_interpolation", "timepillars", "TimePillars, interpolation", ("3a",),
-            ABLATION_STEPS, 20, motion="interpolation"),
-    Variant("abl_preprocessing", "timepillars", "TimePillars, preprocessing", ("3a",),
-            ABLATION_STEPS, 20, motion="preprocessing"),
-    Variant("abl_before_backbone", "timepillars", "TimePillars conv, GRU before the backbone", ("1",),
-            ABLATION_STEPS, 25, placement="before_backbone"),
 )
 BY_NAME = {v.name: v for v in VARIANTS}
 
@@ -148,6 +150,10 @@ def run_variant(v: Variant, seed: int, root: Path, progress: bool) -> dict[str, 
             raise SystemExit(f"[study] {v.run_name(seed)} needs {cfg['transfer']['init_from']}: "
                              "run the pointpillars variant of that seed first")
         resume = (run_dir / "checkpoints").is_dir() and any((run_dir / "checkpoints").iterdir())
+        if not resume and run_dir.is_dir() and any(run_dir.iterdir()):
+            # stopped before its first checkpoint: nothing to resume, start the variant over
+            print(f"[study] {v.run_name(seed)}: no checkpoint in {run_dir}; starting it over", flush=True)
+            shutil.rmtree(run_dir)
         print(f"[study] {v.run_name(seed)}: {'resuming' if resume else 'training'} ({v.steps} steps, "
               f"at most {v.max_minutes:g} min)", flush=True)
         train(None if resume else cfg, run_dir, resume=resume, progress=progress)
@@ -223,8 +229,6 @@ MAX_SHIPPED_BYTES = 10 * 1024 * 1024
 
 def ship(root: Path, directory: Path) -> int:
     """Copy the main variants' best weights (seed 0) into the package with their index entries."""
-    import shutil
-
     from tp_plugin.pretrained_index import entry_for_file, read_index, write_index
 
     kept = {e.name: e for e in read_index(directory)} if (directory / "index.json").is_file() else {}

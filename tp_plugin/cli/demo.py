@@ -54,14 +54,22 @@ def _check_out(out: Path) -> None:
                            "choose an empty or new folder")
 
 
-def load(name: str, model: str) -> tuple[Any, Any]:
-    """(entry, model in eval mode) of shipped weights, sha256 checked; CLIError when they do not fit."""
-    from tp_plugin.models.pretrained import PretrainedError, check_fits, get_weights
+def resolve(name: str, model: str) -> Any:
+    """The index entry of shipped weights for `model` (torch-free); CLIError naming the names that fit."""
+    from tp_plugin.pretrained_index import PretrainedError, check_fits
 
     try:
-        entry = get_weights(name)
-        check_fits(name, model, entry.preset)
-        return entry, entry.build()
+        return check_fits(name, model)
+    except PretrainedError as exc:
+        raise CLIError(str(exc)) from None
+
+
+def build(entry: Any) -> Any:
+    """The entry's model in eval mode, its file's sha256 checked first; CLIError when it fails."""
+    from tp_plugin.pretrained_index import PretrainedError
+
+    try:
+        return entry.build()
     except PretrainedError as exc:
         raise CLIError(str(exc)) from None
 
@@ -127,10 +135,11 @@ def run(args: argparse.Namespace) -> int:
         raise CLIError(f"--threads must be >= 1, got {args.threads}")
     out = Path(args.out)
     _check_out(out)
+    entries = [resolve(args.weights, "timepillars"), resolve(BASELINE, "pointpillars")]  # before any work
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise CLIError(f"--out {out}: cannot create the folder ({exc.strerror or exc})") from None
     from .demo_steps import Demo
 
-    return Demo(args, out).run()
+    return Demo(args, out, *entries).run()

@@ -15,8 +15,8 @@ from .errors import CLIError
 class Demo:
     """One demo run into `out`; `run()` prints each step and returns the exit code."""
 
-    def __init__(self, args: argparse.Namespace, out: Path) -> None:
-        self.args, self.out = args, out
+    def __init__(self, args: argparse.Namespace, out: Path, entry: Any, base_entry: Any) -> None:
+        self.args, self.out, self.entry, self.base_entry = args, out, entry, base_entry
         self.seconds: dict[str, float] = {}
 
     def _step(self, number: int, text: str) -> float:
@@ -37,8 +37,8 @@ class Demo:
         args, out = self.args, self.out
 
         t0 = self._step(1, f"loading the shipped weights {args.weights} and {d.BASELINE} (sha256 checked)")
-        entry, model = d.load(args.weights, "timepillars")
-        base_entry, baseline = d.load(d.BASELINE, "pointpillars")
+        entry, base_entry = self.entry, self.base_entry
+        model, baseline = d.build(entry), d.build(base_entry)
         params = sum(p.numel() for p in model.parameters())
         g = model.grid
         print(f"      TimePillars {entry.preset}: {params:,} parameters, pillar grid {g.nx} x {g.ny} at "

@@ -9,31 +9,46 @@ from pathlib import Path
 
 from tp_plugin.cli.main import main
 from tp_plugin.eval.jsonl import read_boxes_jsonl
+from tp_plugin.eval.metrics import EvalSettings, evaluate
+from tp_plugin.eval.report import result_to_json
 from tp_plugin.export import read_manifest
+from tp_plugin.pretrained_index import get_weights
 
 TP = Path(sys.executable).parent / "tp"
 
 
 def test_demo_runs_end_to_end(tmp_path):
     out = tmp_path / "demo"
-    done = subprocess.run([str(TP), "demo", "--out", str(out), "--frames", "10"], capture_output=True, text=True,
+    done = subprocess.run([str(TP), "demo", "--out", str(out), "--frames", "6"], capture_output=True, text=True,
                           timeout=300, cwd=tmp_path)
     assert done.returncode == 0, done.stderr[-2000:]
     assert f"wrote to {out}/:" in done.stdout and "bev.png" in done.stdout
     assert "dense.onnx passes orin-dla-trt10 lint (0 errors), onnxruntime parity ok" in done.stdout
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["model"] == "timepillars" and summary["preset"] == "tiny"
+    entry = get_weights("timepillars-lite-120m-synth-v1")
+    assert summary["model"] == "timepillars" and summary["preset"] == "lite-120m"
+    assert summary["weights"] == entry.name and summary["sha256"] == entry.sha256
     assert summary["export"]["verdict"] == "pass" and summary["export"]["counts"]["error"] == 0
     assert summary["parity"]["passed"] and summary["parity"]["steps"] == 10
     assert summary["parity"]["worst_relative"] <= 1e-4
     manifest = read_manifest(out / "export")
     assert manifest["model"] == "timepillars" and manifest["lint"]["verdict"] == "pass"
+    assert manifest["checkpoint"]["sha256"] == entry.sha256
     png = (out / "bev.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
+    # the detector detects: the printed metrics are re-derived here from the written files
     gt = read_boxes_jsonl(out / "ground_truth.jsonl", "gt")
-    assert len(gt) == 10
-    assert (out / "predictions.jsonl").is_file() and "PASS" in (out / "lint_dense.txt").read_text()
-    assert "# tp demo: timepillars (tiny)" in (out / "summary.md").read_text()
+    assert len(gt) == 6
+    for name, file in (("TimePillars", "predictions.jsonl"), ("PointPillars", "predictions_pointpillars.jsonl")):
+        pred = read_boxes_jsonl(out / file, "pred")
+        again = result_to_json(evaluate(gt, pred, EvalSettings()))
+        shown = summary["metrics"][name]
+        assert shown["mAP"] > 0.1 and shown["NDS"] > 0.1, (name, shown)
+        assert abs(again["mAP"] - shown["mAP"]) < 1e-9 and abs(again["NDS"] - shown["NDS"]) < 1e-9
+        assert set(shown["mAP_by_bin"]) == {"0-50", "50-100", "100-inf"}
+        assert f"{name:<13} {shown['NDS']:>6.3f} {shown['mAP']:>6.3f}" in done.stdout
+    assert "PASS" in (out / "lint_dense.txt").read_text()
+    assert "# tp demo: timepillars (lite-120m)" in (out / "summary.md").read_text()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["demo"]  # nothing written outside --out
 
 
@@ -42,8 +57,14 @@ def test_demo_refuses_a_foreign_folder(tmp_path, capsys):
     assert main(["demo", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("tp demo: error: --out") and "thesis.tex" in err and len(err.splitlines()) == 1
-    assert main(["demo", "--frames", "3", "--out", str(tmp_path / "new")]) == 2
-    assert "--frames must be in [10, 200]" in capsys.readouterr().err
+    assert main(["demo", "--frames", "0", "--out", str(tmp_path / "new")]) == 2
+    assert "--frames must be in [1, 200]" in capsys.readouterr().err
+    assert main(["demo", "--weights", "timepillars-lite-120m-synth-v9", "--out", str(tmp_path / "new")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "timepillars-lite-120m-synth-v1" in err and len(err.splitlines()) == 1  # the close match
+    assert main(["demo", "--weights", "pointpillars-lite-120m-synth-v1", "--out", str(tmp_path / "new")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "not timepillars" in err and "timepillars-lite-120m-synth-v1" in err and len(err.splitlines()) == 1
     assert not (tmp_path / "new").exists()
     assert main(["demo", "--out", "/proc/tp-demo-x"]) == 2  # fails at once, before any work
     err = capsys.readouterr().err.strip()

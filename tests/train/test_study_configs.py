@@ -1,0 +1,68 @@
+"""benchmarks/study.py: every variant's config is a valid `tp train` config with the study's protocol."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from tp_plugin.registries import MODELS, load_builtins
+from tp_plugin.train.config import resolve_config_path, train_config_dict, validate_train_config
+
+BENCH = Path(__file__).resolve().parents[2] / "benchmarks"
+
+
+@pytest.fixture(scope="module")
+def study():
+    sys.path.insert(0, str(BENCH))
+    try:
+        spec = importlib.util.spec_from_file_location("study_under_test", BENCH / "study.py")
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[spec.name] = module  # dataclasses look their module up
+        spec.loader.exec_module(module)
+        yield module
+    finally:
+        sys.modules.pop("study_under_test", None)
+        sys.path.remove(str(BENCH))
+
+
+def resolved(study, name: str, root: Path, seed: int = 0) -> dict:
+    return train_config_dict(validate_train_config(study.train_config(study.BY_NAME[name], seed, root)))
+
+
+def test_every_variant_is_a_valid_train_config(study, tmp_path):
+    load_builtins()
+    names = [v.name for v in study.VARIANTS]
+    assert len(set(names)) == len(names) == 10
+    for name in names:
+        cfg = resolved(study, name, tmp_path)
+        assert cfg["steps"] == study.BY_NAME[name].steps and cfg["train_data"]["split"] == "train"
+
+
+def test_pointpillars_is_the_shipped_config(study, tmp_path):
+    shipped = json.loads(resolve_config_path("pointpillars-lite-120m").read_text())
+    assert resolved(study, "pointpillars", tmp_path) == train_config_dict(validate_train_config(shipped))
+
+
+def test_timepillars_variants_follow_the_protocol(study, tmp_path):
+    load_builtins()
+    main = resolved(study, "timepillars_conv", tmp_path, seed=1)
+    preset = MODELS.validate({"type": "timepillars", **MODELS.preset_config("timepillars", "lite-120m")})
+    assert MODELS.validate(main["model"]) == preset  # the shipped weights fit `--preset lite-120m`
+    for name in [v.name for v in study.VARIANTS if v.model == "timepillars"]:
+        cfg = resolved(study, name, tmp_path, seed=1)
+        assert cfg["transfer"]["init_from"] == str(tmp_path / "pointpillars-s1" / "best.safetensors")
+        assert cfg["transfer"]["freeze"] == ["encoder", "dense.backbone.blocks"]
+        assert (cfg["cycle"]["k_min"], cfg["cycle"]["k_max"], cfg["eval"]["past_scans"]) == (2, 2, 2)
+    motion = {n: resolved(study, n, tmp_path)["model"]["motion"] for n in
+              ("abl_conv", "abl_conv_noaux", "abl_conv_nowarp", "abl_conv_nowarp_noaux")}
+    assert [(m["aux_head"], m["init_cell_size"]) for m in motion.values()] == [
+        (True, 0.8), (False, 0.8), (True, None), (False, None)]
+    assert resolved(study, "abl_before_backbone", tmp_path)["model"]["memory_placement"] == "before_backbone"
+    assert resolved(study, "abl_interpolation", tmp_path)["model"]["motion"]["type"] == "interpolation"
+    assert resolved(study, "abl_preprocessing", tmp_path)["model"]["motion"]["num_scans"] == 3
+    ablations = {v.steps for v in study.VARIANTS if v.name.startswith("abl_")}
+    assert ablations == {study.ABLATION_STEPS}  # one equal budget inside the ablation group

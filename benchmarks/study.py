@@ -22,6 +22,8 @@ import json
 import shutil
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -69,7 +71,7 @@ ABLATION_STEPS = 800  # every ablation row, its own short conv reference include
 VARIANTS: tuple[Variant, ...] = (
     # the three main models: `tp train`'s shipped lite-120m configs, 30 minutes of this CPU each
     Variant("pointpillars", "pointpillars", "PointPillars", ("3", "4"), 5000, 30),
-    Variant("mf_pointpillars", "mf_pointpillars", "MF PointPillars (3 scans)", ("3", "4"), 3000, 30),
+    Variant("mf_pointpillars", "mf_pointpillars", "MF PointPillars (3 scans)", ("3", "4"), 2300, 35),
     Variant("timepillars_conv", "timepillars", "TimePillars, conv motion", ("3", "4"), MAIN_TP_STEPS, 40),
     # ablations at one shorter budget, in the order they run: Table 2 (aux task), Table 1 (GRU placement),
     # the motion rows of Table 3b, then Table 2's no-warp starts
@@ -136,7 +138,26 @@ def train_config(v: Variant, seed: int, root: Path) -> dict[str, Any]:
 # ---------------------------------------------------------------------------------------------
 # run
 # ---------------------------------------------------------------------------------------------
+@contextmanager
+def run_lock(root: Path, name: str) -> Iterator[None]:
+    """An exclusive lock on one variant's run, so two study processes never train or wipe the same run."""
+    import fcntl
+
+    root.mkdir(parents=True, exist_ok=True)
+    with open(root / f".{name}.lock", "w") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise SystemExit(f"[study] {name}: another study process holds {root / f'.{name}.lock'}") from None
+        yield
+
+
 def run_variant(v: Variant, seed: int, root: Path, progress: bool) -> dict[str, Any]:
+    with run_lock(root, v.run_name(seed)):
+        return _run_variant(v, seed, root, progress)
+
+
+def _run_variant(v: Variant, seed: int, root: Path, progress: bool) -> dict[str, Any]:
     from tp_plugin.train import train
 
     run_dir = root / v.run_name(seed)
@@ -228,41 +249,64 @@ MAX_SHIPPED_BYTES = 10 * 1024 * 1024
 
 
 def ship(root: Path, directory: Path) -> int:
-    """Copy the main variants' best weights (seed 0) into the package with their index entries."""
+    """Copy the main variants' best weights (seed 0) into the package with their index entries.
+
+    Every file is copied and checked under a temporary name first; the files then replace the old
+    ones and index.json is written last, so a failure leaves the shipped set as it was.
+    """
     from tp_plugin.pretrained_index import entry_for_file, read_index, write_index
 
-    kept = {e.name: e for e in read_index(directory)} if (directory / "index.json").is_file() else {}
-    for name, (variant, model, summary) in SHIPPED.items():
-        run_dir = root / variant
-        test_file = run_dir / "test.json"
-        if not test_file.is_file():
-            print(f"[ship] {name}: {variant} has no test.json yet; skipped")
-            continue
-        src = run_dir / "best.safetensors"
-        if src.stat().st_size > MAX_SHIPPED_BYTES:
-            raise SystemExit(f"[ship] {src} is {src.stat().st_size / 1e6:.1f} MB, over the 10 MB limit")
-        dst = directory / f"{name}.safetensors"
-        tmp = dst.with_suffix(".tmp")
-        shutil.copyfile(src, tmp)
-        tmp.replace(dst)
-        result = json.loads(test_file.read_text())
-        cfg = json.loads((run_dir / "config.json").read_text())
-        test = result["test"]
-        metrics = {k: result[k] for k in ("NDS", "mAP", "mATE", "mASE", "mAOE", "classes", "bins")}
-        kept[name] = entry_for_file(
-            name, model, "lite-120m", dst, summary=summary,
-            command=f"python benchmarks/study.py run --only {variant}",
-            train_config=cfg, metrics=metrics,
-            evaluation={"split": "test", "frames": test["frames"], "past_scans": test["past_scans"],
-                        "score_floor": test["score_floor"], "world_seed": test["world_seed"],
-                        "command": f"python benchmarks/study.py run --only {variant} (writes "
-                                   f"runs/study/{variant}/test.json)",
-                        "training": result["training"]})
-        print(f"[ship] {name}: {dst} ({dst.stat().st_size / 1e6:.2f} MB), test NDS {result['NDS']:.3f} "
-              f"mAP {result['mAP']:.3f}")
+    directory.mkdir(parents=True, exist_ok=True)
+    kept = {e.name: e for e in read_index(directory)}
+    staged: list[tuple[Path, Path]] = []
+    fresh = {}
+    try:
+        for name, (variant, model, summary) in SHIPPED.items():
+            run_dir = root / variant
+            if not (run_dir / "test.json").is_file():
+                print(f"[ship] {name}: {variant} has no test.json yet; skipped")
+                continue
+            src = run_dir / "best.safetensors"
+            if src.stat().st_size > MAX_SHIPPED_BYTES:
+                raise SystemExit(f"[ship] {src} is {src.stat().st_size / 1e6:.1f} MB, over the 10 MB limit")
+            dst = directory / f"{name}.safetensors"
+            tmp = directory / f"staged-{name}.safetensors"
+            shutil.copyfile(src, tmp)
+            staged.append((tmp, dst))
+            fresh[name] = shipped_entry(name, variant, model, summary, root, tmp, entry_for_file)
+        for tmp, dst in staged:
+            tmp.replace(dst)
+        staged.clear()
+    finally:
+        for tmp, _ in staged:
+            tmp.unlink(missing_ok=True)
+    for name, entry in fresh.items():
+        kept[name] = entry.model_copy(update={"file": f"{name}.safetensors"})
+        print(f"[ship] {name}: {directory / kept[name].file} ({entry.bytes / 1e6:.2f} MB), test NDS "
+              f"{entry.metrics['NDS']:.3f} mAP {entry.metrics['mAP']:.3f}")
     write_index(directory, list(kept.values()))
     print(f"[ship] wrote {directory / 'index.json'} ({len(kept)} entries)")
     return 0
+
+
+def shipped_entry(name: str, variant: str, model: str, summary: str, root: Path, path: Path, make: Any) -> Any:
+    """The index entry of a variant's weights at `path`: its test metrics and how to remake them."""
+    result = json.loads((root / variant / "test.json").read_text())
+    cfg = json.loads((root / variant / "config.json").read_text())
+    init = cfg.get("transfer", {}).get("init_from")
+    if init:  # the training machine's path, as the study's layout names it
+        cfg["transfer"]["init_from"] = str(Path(init).relative_to(root.parent.parent)) \
+            if Path(init).is_relative_to(root.parent.parent) else init
+    order = ["pointpillars"] if variant == "pointpillars" else ["pointpillars", variant]
+    command = "python benchmarks/study.py run --only " + " ".join(order)
+    test = result["test"]
+    metrics = {k: result[k] for k in ("NDS", "mAP", "mATE", "mASE", "mAOE", "classes", "bins")}
+    return make(name, model, "lite-120m", path, summary=summary, command=command, train_config=cfg,
+                metrics=metrics,
+                evaluation={"split": "test", "frames": test["frames"], "past_scans": test["past_scans"],
+                            "score_floor": test["score_floor"], "world_seed": test["world_seed"],
+                            "command": f"{command} (writes runs/study/{variant}/test.json)",
+                            "training": result["training"]})
 
 
 # ---------------------------------------------------------------------------------------------

@@ -39,17 +39,21 @@ def load_results(root: Path, variants: Sequence[Any]) -> dict[str, list[dict[str
 
 
 def values(results: list[dict[str, Any]], key: Sequence[str]) -> list[float]:
+    """The metric at `key` of each seed; a class or bin without ground truth (None) is left out."""
     found = []
     for r in results:
         x: Any = r
         for k in key:
-            x = x[k]
-        found.append(float(x))
+            x = None if x is None else x[k]
+        if x is not None:
+            found.append(float(x))
     return found
 
 
 def cell(results: list[dict[str, Any]], key: Sequence[str]) -> str:
     xs = values(results, key)
+    if not xs:
+        return "—"
     if len(xs) == 1:
         return f"{xs[0]:.3f}"
     return f"{statistics.mean(xs):.3f} ± {max(xs) - min(xs):.3f}"
@@ -82,12 +86,12 @@ def table3(res: dict[str, list[dict[str, Any]]], labels: dict[str, str], hz: dic
             h = hz.get(labels_model(name), {})
             lines.append(row(labels[name], res[name], SUMMARY + PER_CLASS,
                              [_hz(h, "lite-120m"), _hz(h, "zod-120m"), budget(res[name])]))
-    lines += ["", "### Table 3b: TimePillars motion variants at the ablation budget (test split)", "", *head]
+    lines += ["", "### Table 3b: TimePillars motion variants at the ablation budget (test split)", "",
+              "| Model | NDS | mATE | mASE | mAOE | mAP | AP Vehicle | AP Vuln. vehicle | AP Pedestrian "
+              "| steps / min |", "| --- |" + " ---: |" * 9]
     for name in ("abl_conv", "abl_interpolation", "abl_preprocessing"):
         if name in res:
-            h = hz.get(name, {})
-            lines.append(row(labels[name], res[name], SUMMARY + PER_CLASS,
-                             [_hz(h, "lite-120m"), _hz(h, "zod-120m"), budget(res[name])]))
+            lines.append(row(labels[name], res[name], SUMMARY + PER_CLASS, [budget(res[name])]))
     return lines
 
 
@@ -119,14 +123,19 @@ def table4(res: dict[str, list[dict[str, Any]]], labels: dict[str, str]) -> list
     for name in ("pointpillars", "mf_pointpillars", "timepillars_conv"):
         if name in res:
             keys = [("bins", b, c) for b, c in cols]
-            mean_bins = [f"{statistics.mean(bin_map(res[name], b)):.3f}" for b in BINS]
+            mean_bins = [f"{statistics.mean(m):.3f}" if (m := bin_map(res[name], b)) else "—" for b in BINS]
             lines.append(row(labels[name], res[name], keys, mean_bins))
     return lines
 
 
 def bin_map(results: list[dict[str, Any]], b: str) -> list[float]:
-    """mAP of one distance bin per seed (mean over the classes)."""
-    return [statistics.mean(float(r["bins"][b][c]) for c in CLASSES) for r in results]
+    """mAP of one distance bin per seed: the mean AP over the classes with ground truth in the bin."""
+    out = []
+    for r in results:
+        aps = [float(r["bins"][b][c]) for c in CLASSES if r["bins"][b].get(c) is not None]
+        if aps:
+            out.append(statistics.mean(aps))
+    return out
 
 
 def plot_bins(res: dict[str, list[dict[str, Any]]], labels: dict[str, str], out: Path) -> None:
@@ -140,7 +149,7 @@ def plot_bins(res: dict[str, list[dict[str, Any]]], labels: dict[str, str], out:
     fig, ax = plt.subplots(figsize=(8, 4))
     width = 0.8 / max(len(names), 1)
     for i, name in enumerate(names):
-        ys = [statistics.mean(bin_map(res[name], b)) for b in BINS]
+        ys = [statistics.mean(m) if (m := bin_map(res[name], b)) else 0.0 for b in BINS]
         ax.bar([k + i * width for k in range(len(BINS))], ys, width, label=labels[name])
     ax.set_xticks([k + 0.4 - width / 2 for k in range(len(BINS))], [f"[{b.replace('-', ', ')})" for b in BINS])
     ax.set_ylabel("mAP (test split)")
@@ -193,7 +202,7 @@ def measure_hz(root: Path, frames: int = 6, threads: int = 2) -> dict[str, Any]:
     for model in ("pointpillars", "mf_pointpillars", "timepillars"):
         hz[model] = {}
         for preset in ("lite-120m", "zod-120m"):
-            hz[model][preset] = bench(model, preset, frames, threads)["total"]
+            hz[model][preset] = bench(model, preset, frames, threads)["ms"]["total"]
     write_text_atomic(root / HZ_FILE, json.dumps(hz, indent=2) + "\n")
     return hz
 

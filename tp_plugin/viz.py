@@ -78,7 +78,7 @@ def render_bev(
     """Draw a BEV PNG of `key` (and `past`, newest first) with ground-truth and predicted boxes.
 
     box_colors "class": one colour per class (ground truth solid, predictions dashed); "source":
-    ground truth green and predictions red, whatever the class.
+    ground truth green and predictions magenta, whatever the class.
     """
     from matplotlib.collections import LineCollection
     from matplotlib.colors import LinearSegmentedColormap

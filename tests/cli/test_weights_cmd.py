@@ -167,7 +167,8 @@ def test_run_weights_exports_once_into_the_cache(shipped, tmp_path, monkeypatch,
     assert main(argv) == 0  # the second run reuses the export
     out, err = capsys.readouterr()
     assert "exporting" not in err and "3 frames of timepillars" in out
-    assert [p.name for p in folder.parent.iterdir()] == [folder.name]  # no staging folders left behind
+    # no staging folders left behind; the lock file that serialises concurrent runs stays
+    assert sorted(p.name for p in folder.parent.iterdir()) == [folder.name, folder.name + ".lock"]
     dense = folder / "dense.onnx"
     dense.write_bytes(dense.read_bytes() + b"\0")  # a changed graph: its manifest no longer verifies
     assert main(argv) == 0
@@ -188,3 +189,6 @@ def test_eval_with_weights(shipped, tmp_path, capsys):
                  "pp-tiny-test-v1", "--data", "synthetic"]) == 2
     assert "not allowed with argument" in capsys.readouterr().err
     assert "missing --data" in one_line_error(capsys, ["eval", "--weights", "pp-tiny-test-v1"])
+    err = one_line_error(capsys, ["eval", "--weights", "pp-tiny-test-v1", "--preset", "zod-120m", "--data",
+                                  "synthetic"])  # a preset the weights are not for, without --model
+    assert "not preset zod-120m" in err and "pointpillars tiny" in err

@@ -213,13 +213,11 @@ def test_write_index_checks_the_files(shipped, tmp_path):
 def test_the_shipped_index():
     """Every shipped entry: its file exists, is <= 10 MB, matches its sha256 and loads into its model."""
     index = pretrained_index.DEFAULT_DIR / "index.json"
-    if not index.exists():
-        assert list_weights() == []
-        return
+    assert index.is_file(), f"{index} is not shipped"
     entries = {e.name: e for e in list_weights()}
-    assert set(SHIPPED) <= set(entries), sorted(entries)
+    assert set(entries) == set(SHIPPED), sorted(entries)
     for name, entry in entries.items():
-        assert (entry.model, entry.preset) == SHIPPED.get(name, (entry.model, entry.preset)), name
+        assert (entry.model, entry.preset) == SHIPPED[name], name
         assert entry.path.parent == index.parent and entry.path.is_file(), name
         assert entry.bytes == entry.path.stat().st_size <= 10 * 1024 * 1024, name
         assert entry.sha256 == hashlib.sha256(entry.path.read_bytes()).hexdigest(), name

@@ -24,8 +24,6 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from .errors import CLIError
 
 DRIVE_FORMAT = 1
@@ -141,6 +139,8 @@ def write_synthetic_drive(dataset: Any, out: Path, indices: Sequence[int], scans
     Ground truth is `dataset.render(i)`'s keyframe boxes, so the ignore rule is the dataset's own over
     the keyframe's 1 + num_past scans, whatever `scans_per_frame` is.
     """
+    import numpy as np
+
     from tp_plugin.eval.jsonl import write_boxes_jsonl
 
     s = dataset.settings

@@ -54,26 +54,6 @@ def _check_out(out: Path) -> None:
                            "choose an empty or new folder")
 
 
-def resolve(name: str, model: str) -> Any:
-    """The index entry of shipped weights for `model` (torch-free); CLIError naming the names that fit."""
-    from tp_plugin.pretrained_index import PretrainedError, check_fits
-
-    try:
-        return check_fits(name, model)
-    except PretrainedError as exc:
-        raise CLIError(str(exc)) from None
-
-
-def build(entry: Any) -> Any:
-    """The entry's model in eval mode, its file's sha256 checked first; CLIError when it fails."""
-    from tp_plugin.pretrained_index import PretrainedError
-
-    try:
-        return entry.build()
-    except PretrainedError as exc:
-        raise CLIError(str(exc)) from None
-
-
 def val_drive(entry: Any, scenes: int, seed: int) -> list[Any]:
     """`scenes` val keyframes of the weights' own world, each with its SCANS - 1 past scans."""
     from tp_plugin.registries import DATASETS, load_builtins
@@ -135,7 +115,13 @@ def run(args: argparse.Namespace) -> int:
         raise CLIError(f"--threads must be >= 1, got {args.threads}")
     out = Path(args.out)
     _check_out(out)
+    from .weights_cmd import resolve
+
     entries = [resolve(args.weights, "timepillars"), resolve(BASELINE, "pointpillars")]  # before any work
+    for entry in entries:
+        if not isinstance(entry.train_config.get("val_data"), dict):
+            raise CLIError(f"weights {entry.name!r}: their index entry has no train_config.val_data to draw "
+                           "the demo drive from")
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:

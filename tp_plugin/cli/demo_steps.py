@@ -10,6 +10,7 @@ from typing import Any
 
 from . import demo as d
 from .errors import CLIError
+from .weights_cmd import build
 
 
 class Demo:
@@ -38,7 +39,7 @@ class Demo:
 
         t0 = self._step(1, f"loading the shipped weights {args.weights} and {d.BASELINE} (sha256 checked)")
         entry, base_entry = self.entry, self.base_entry
-        model, baseline = d.build(entry), d.build(base_entry)
+        model, baseline = build(entry), build(base_entry)
         params = sum(p.numel() for p in model.parameters())
         g = model.grid
         print(f"      TimePillars {entry.preset}: {params:,} parameters, pillar grid {g.nx} x {g.ny} at "
@@ -112,16 +113,11 @@ class Demo:
         return 0
 
     def _export(self, model: Any, entry: Any) -> tuple[Any, str]:
-        from constraints.errors import LintError
-        from tp_plugin.export import export
+        from .export_cmd import ship
 
         t0 = self._step(3, f"exporting encoder.onnx + dense.onnx and linting dense.onnx for {d.TARGET}")
-        try:
-            result = export(model, self.out / "export", target=d.TARGET, preset=entry.preset,
-                            checkpoint=entry.path)
-        except LintError as exc:
-            print(exc.report.to_text())
-            raise CLIError(f"the ship gate refused timepillars: dense.onnx fails {d.TARGET}", code=1) from None
+        result = ship(model, self.out / "export", target=d.TARGET, preset=entry.preset, checkpoint=entry.path,
+                      weights=entry.name)
         lint_text = result.report.to_text()
         _write_text(self.out / "lint_dense.txt", lint_text + "\n")
         print("      " + lint_text.splitlines()[0])

@@ -124,13 +124,16 @@ def _run_model(args: argparse.Namespace) -> tuple[dict, dict]:
     from tp_plugin.postprocess.pipeline import PostprocessConfig
 
     clash = [f"--{a}" for a in FILE_ARGS if getattr(args, a) is not None]
+    if getattr(args, "gt_frames_only", False):
+        clash.append("--gt-frames-only")
     if clash:
         raise CLIError(f"{', '.join(clash)} cannot be combined with --model/--checkpoint/--data")
     if args.weights is not None and args.data is None:
         raise CLIError("model evaluation with --weights needs --data (missing --data)")
     missing = [f"--{a}" for a in ("model", "checkpoint", "data") if getattr(args, a) is None]
     if args.weights is None and missing:
-        raise CLIError(f"model evaluation needs --model, --checkpoint and --data (missing {', '.join(missing)})")
+        raise CLIError(f"model evaluation needs --model, --checkpoint and --data (missing {', '.join(missing)}), "
+                       "or --weights NAME and --data")
     if args.frames < 1 or args.batch_size < 1:
         raise CLIError(f"--frames and --batch-size must be >= 1, got {args.frames} and {args.batch_size}")
     if args.past_scans < 0:

@@ -69,9 +69,15 @@ def resolve(name: str, model: str | None = None, preset: str | None = None) -> A
     from tp_plugin.pretrained_index import PretrainedError, check_fits, get_weights
 
     try:
-        return get_weights(name) if model is None else check_fits(name, model, preset)
+        if model is not None:
+            return check_fits(name, model, preset)
+        entry = get_weights(name)
     except PretrainedError as exc:
         raise CLIError(str(exc)) from None
+    if preset is not None and entry.preset != preset:
+        raise CLIError(f"weights {name!r} are for {entry.describe()}, not preset {preset}; omit --preset to use "
+                       f"theirs")
+    return entry
 
 
 def build(entry: Any) -> Any:
@@ -113,20 +119,40 @@ def check_exported_from(directory: str | os.PathLike[str], entry: Any) -> None:
 
 
 def cached_export(entry: Any) -> Path:
-    """The export of `entry` in the cache, made once through the ship gate; reused while it verifies."""
-    from tp_plugin import __version__
-    from tp_plugin.export.manifest import ManifestError, read_manifest
+    """The export of `entry` in the cache, made once through the ship gate; reused while it verifies.
+
+    A lock file beside the folder serialises concurrent `tp run --weights` processes: the first exports,
+    the others wait and reuse its folder. An export made by another tp-plugin, torch, onnx or
+    onnxruntime version is made again.
+    """
+    import fcntl
 
     folder = export_cache_dir() / f"{entry.name}-{entry.sha256[:12]}"
-    if folder.is_dir():
-        try:
-            manifest = read_manifest(folder)
-            if exported_sha256(manifest) == entry.sha256 and manifest.get("package_version") == __version__:
-                return folder
-        except ManifestError:
-            pass  # an incomplete or changed export: made again below (the gate replaces it atomically)
-    from .export_cmd import ship
+    try:
+        folder.parent.mkdir(parents=True, exist_ok=True)
+        lock = open(folder.with_name(folder.name + ".lock"), "w")  # noqa: SIM115 (held until the end)
+    except OSError as exc:
+        raise CLIError(f"export cache {folder.parent}: cannot write ({exc.strerror or exc})") from None
+    with lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if _reusable(folder, entry):
+            return folder
+        from .export_cmd import ship
 
-    print(f"exporting weights {entry.name} to {folder} (once; later runs reuse it) ...", file=sys.stderr)
-    ship(build(entry), folder, preset=entry.preset, checkpoint=entry.path, weights=entry.name)
+        print(f"exporting weights {entry.name} to {folder} (once; later runs reuse it) ...", file=sys.stderr)
+        ship(build(entry), folder, preset=entry.preset, checkpoint=entry.path, weights=entry.name)
     return folder
+
+
+def _reusable(folder: Path, entry: Any) -> bool:
+    """Whether the cached export verifies, records these weights and was made by the running versions."""
+    from tp_plugin.export.gate import versions
+    from tp_plugin.export.manifest import ManifestError, read_manifest
+
+    if not folder.is_dir():
+        return False
+    try:
+        manifest = read_manifest(folder)
+    except (ManifestError, OSError):
+        return False  # an incomplete or changed export: made again (the gate replaces it atomically)
+    return exported_sha256(manifest) == entry.sha256 and manifest.get("versions") == versions()

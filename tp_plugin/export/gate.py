@@ -96,7 +96,8 @@ def lint_summary(report: Report) -> dict[str, Any]:
     }
 
 
-def _versions() -> dict[str, str]:
+def versions() -> dict[str, str]:
+    """The versions an export records (tp-plugin, torch, onnx, onnxruntime)."""
     import onnx
     import torch
 
@@ -157,7 +158,7 @@ def export(
             "graphs": {file: spec.to_dict() for file, spec in graphs.items()},
             "runtime": runtime_spec(model),
             "package_version": __version__,
-            "versions": _versions(),
+            "versions": versions(),
             "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         }
         write_json_atomic(staging / MANIFEST_NAME, manifest)

@@ -33,7 +33,7 @@ def test_demo_runs_end_to_end(tmp_path):
     assert summary["parity"]["worst_relative"] <= 1e-4
     manifest = read_manifest(out / "export")
     assert manifest["model"] == "timepillars" and manifest["lint"]["verdict"] == "pass"
-    assert manifest["checkpoint"]["sha256"] == entry.sha256
+    assert manifest["checkpoint"]["sha256"] == entry.sha256 and manifest["weights"] == entry.name
     png = (out / "bev.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
     # the detector detects: the printed metrics are re-derived here from the written files

@@ -284,7 +284,8 @@ def ship(root: Path, directory: Path) -> int:
         kept[name] = entry.model_copy(update={"file": f"{name}.safetensors"})
         print(f"[ship] {name}: {directory / kept[name].file} ({entry.bytes / 1e6:.2f} MB), test NDS "
               f"{entry.metrics['NDS']:.3f} mAP {entry.metrics['mAP']:.3f}")
-    write_index(directory, list(kept.values()))
+    order = [*SHIPPED, *(n for n in kept if n not in SHIPPED)]
+    write_index(directory, [kept[n] for n in order if n in kept])
     print(f"[ship] wrote {directory / 'index.json'} ({len(kept)} entries)")
     return 0
 

@@ -6,7 +6,6 @@ from __future__ import annotations
 import importlib.util
 import json
 import re
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -21,14 +20,6 @@ from tp_plugin.eval.jsonl import read_boxes_jsonl
 FRAMES, SCANS = 3, 3
 SHIPPING_CONFTEST = Path(__file__).resolve().parents[1] / "shipping" / "conftest.py"
 FRAME_LINE = re.compile(r"^(\S+)  (carry|reset)  points ")
-
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread() -> Iterator[None]:
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,6 @@ import hashlib
 import json
 import subprocess
 import sys
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -26,14 +25,6 @@ ENTRIES = (("pp-tiny-test-v1", "pointpillars", 0), ("pp-tiny-test-v2", "pointpil
            ("tp-tiny-test-v1", "timepillars", 2))
 JSON_KEYS = {"name", "model", "preset", "file", "bytes", "sha256", "summary", "command", "train_config",
              "metrics", "evaluation", "path"}
-
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread() -> Iterator[None]:
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="module")

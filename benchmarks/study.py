@@ -66,7 +66,7 @@ class Variant:
 
 
 MAIN_TP_STEPS = 2400  # ~0.75 s a step at batch 2, 3 scans: about 30 minutes, PointPillars' budget
-ABLATION_STEPS = 800  # every ablation row, its own short conv reference included: about 10 minutes
+ABLATION_STEPS = 1200  # every ablation row, its own conv reference included: about 14 minutes
 
 VARIANTS: tuple[Variant, ...] = (
     # the three main models: `tp train`'s shipped lite-120m configs, 30 minutes of this CPU each
@@ -76,19 +76,19 @@ VARIANTS: tuple[Variant, ...] = (
     # ablations at one shorter budget, in the order they run: Table 2 (aux task), Table 1 (GRU placement),
     # the motion rows of Table 3b, then Table 2's no-warp starts
     Variant("abl_conv", "timepillars", "TimePillars conv, aux, analytic start", ("1", "2", "3b"),
-            ABLATION_STEPS, 20),
+            ABLATION_STEPS, 25),
     Variant("abl_conv_noaux", "timepillars", "TimePillars conv, no aux, analytic start", ("2",),
-            ABLATION_STEPS, 20, aux=False),
+            ABLATION_STEPS, 25, aux=False),
     Variant("abl_before_backbone", "timepillars", "TimePillars conv, GRU before the backbone", ("1",),
-            ABLATION_STEPS, 25, placement="before_backbone"),
+            ABLATION_STEPS, 35, placement="before_backbone"),
     Variant("abl_interpolation", "timepillars", "TimePillars, interpolation", ("3b",),
-            ABLATION_STEPS, 20, motion="interpolation"),
+            ABLATION_STEPS, 25, motion="interpolation"),
     Variant("abl_preprocessing", "timepillars", "TimePillars, preprocessing", ("3b",),
-            ABLATION_STEPS, 20, motion="preprocessing"),
+            ABLATION_STEPS, 25, motion="preprocessing"),
     Variant("abl_conv_nowarp", "timepillars", "TimePillars conv, aux, no-warp start", ("2",),
-            ABLATION_STEPS, 20, start="nowarp"),
+            ABLATION_STEPS, 25, start="nowarp"),
     Variant("abl_conv_nowarp_noaux", "timepillars", "TimePillars conv, no aux, no-warp start", ("2",),
-            ABLATION_STEPS, 20, aux=False, start="nowarp"),
+            ABLATION_STEPS, 25, aux=False, start="nowarp"),
 )
 BY_NAME = {v.name: v for v in VARIANTS}
 

@@ -66,3 +66,27 @@ def test_timepillars_variants_follow_the_protocol(study, tmp_path):
     assert resolved(study, "abl_preprocessing", tmp_path)["model"]["motion"]["num_scans"] == 3
     ablations = {v.steps for v in study.VARIANTS if v.name.startswith("abl_")}
     assert ablations == {study.ABLATION_STEPS}  # one equal budget inside the ablation group
+
+
+def _result(nds: float, bins: dict) -> dict:
+    classes = {c: {"AP": nds, "ATE": 0.1, "ASE": 0.1, "AOE": 0.1} for c in ("Vehicle", "VulnerableVehicle",
+                                                                           "Pedestrian")}
+    return {"NDS": nds, "mAP": nds, "mATE": 0.1, "mASE": 0.1, "mAOE": 0.1, "classes": classes, "bins": bins,
+            "training": {"steps": 10, "elapsed_min": 1.0}}
+
+
+def test_report_cells_seeds_and_empty_bins(study):
+    import study_report
+
+    bins = {"0-50": {"Vehicle": 0.5, "VulnerableVehicle": 0.3, "Pedestrian": None},
+            "50-100": {"Vehicle": None, "VulnerableVehicle": None, "Pedestrian": None},
+            "100-inf": {"Vehicle": 0.2, "VulnerableVehicle": 0.0, "Pedestrian": 0.1}}
+    one, two = _result(0.4, bins), _result(0.5, bins)
+    assert study_report.cell([one], ("NDS",)) == "0.400"
+    assert study_report.cell([one, two], ("NDS",)) == "0.450 ± 0.100"  # mean ± (max - min) over seeds
+    assert study_report.cell([one], ("bins", "50-100", "Vehicle")) == "—"  # no ground truth in the bin
+    assert study_report.bin_map([one], "0-50") == [0.4]  # the classes with ground truth only
+    assert study_report.bin_map([one], "50-100") == []
+    lines = study_report.table4({"pointpillars": [one, two]}, {"pointpillars": "PointPillars"})
+    assert lines[-1] == ("| PointPillars (2 seeds) | 0.500 ± 0.000 | — | 0.200 ± 0.000 | 0.300 ± 0.000 | — "
+                         "| 0.000 ± 0.000 | — | — | 0.100 ± 0.000 | 0.400 | — | 0.100 |")

@@ -50,7 +50,8 @@ def register(sub: Any) -> None:
     p.add_argument("--max-rotation", type=float, default=None, metavar="RAD",
                    help="reset when the heading changes by more than RAD between scans (default 0.5)")
     p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads (default: all cores)")
-    p.add_argument("--quiet", action="store_true", help="only the summary, no per-frame lines; warnings after the first 3 become a count")
+    p.add_argument("--quiet", action="store_true",
+                   help="only the summary, no per-frame lines; warnings after the first 3 become a count")
     p.set_defaults(func=run)
 
 

@@ -20,6 +20,7 @@ import argparse
 import copy
 import json
 import shutil
+import statistics
 import sys
 import time
 from collections.abc import Iterator
@@ -222,15 +223,8 @@ def training_record(run_dir: Path) -> dict[str, Any]:
     best = json.loads((run_dir / "best.json").read_text()) if (run_dir / "best.json").is_file() else {}
     last = train_rows[-1] if train_rows else {}
     return {"steps": last.get("step"), "elapsed_min": round(last.get("elapsed_s", 0.0) / 60, 1),
-            "step_s_median": median([r["step_s"] for r in train_rows if "step_s" in r]), "best": best}
-
-
-def median(values: list[float]) -> float | None:
-    if not values:
-        return None
-    s = sorted(values)
-    mid = len(s) // 2
-    return s[mid] if len(s) % 2 else 0.5 * (s[mid - 1] + s[mid])
+            "step_s_median": statistics.median(steps) if (steps := [r["step_s"] for r in train_rows if "step_s" in r])
+            else None, "best": best}
 
 
 # ---------------------------------------------------------------------------------------------

@@ -8,6 +8,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from tp_plugin.atomic import write_text_atomic
+
 from . import demo as d
 from .errors import CLIError
 from .weights_cmd import build
@@ -91,7 +93,7 @@ class Demo:
         from tp_plugin.export.manifest import write_json_atomic
 
         write_json_atomic(out / "summary.json", summary)
-        _write_text(out / "summary.md", summary_markdown(summary, lint_text, parity.to_text()))
+        write_text_atomic(out / "summary.md", summary_markdown(summary, lint_text, parity.to_text()))
         tp = rows["TimePillars"]
         print(f"\nTimePillars {entry.preset} ({entry.name}): dense.onnx passes {d.TARGET} lint "
               f"({result.report.counts()['error']} errors), onnxruntime parity "
@@ -119,7 +121,7 @@ class Demo:
         result = ship(model, self.out / "export", target=d.TARGET, preset=entry.preset, checkpoint=entry.path,
                       weights=entry.name)
         lint_text = result.report.to_text()
-        _write_text(self.out / "lint_dense.txt", lint_text + "\n")
+        write_text_atomic(self.out / "lint_dense.txt", lint_text + "\n")
         print("      " + lint_text.splitlines()[0])
         self._done("export", t0)
         return result, lint_text
@@ -197,9 +199,3 @@ def summary_markdown(s: dict[str, Any], lint_text: str, parity_text: str) -> str
         "`tp-lint export/dense.onnx`.",
         "",
     ])
-
-
-def _write_text(path: Path, text: str) -> None:
-    from tp_plugin.atomic import write_text_atomic
-
-    write_text_atomic(path, text)

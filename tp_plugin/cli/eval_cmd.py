@@ -124,7 +124,7 @@ def _run_model(args: argparse.Namespace) -> tuple[dict, dict]:
     from tp_plugin.postprocess.pipeline import PostprocessConfig
 
     clash = [f"--{a}" for a in FILE_ARGS if getattr(args, a) is not None]
-    if getattr(args, "gt_frames_only", False):
+    if args.gt_frames_only:
         clash.append("--gt-frames-only")
     if clash:
         raise CLIError(f"{', '.join(clash)} cannot be combined with --model/--checkpoint/--data")

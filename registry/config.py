@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import math
 import typing
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING, Annotated, Any
 
 from pydantic import (
@@ -25,11 +26,12 @@ if TYPE_CHECKING:
 
 
 class ConfigModel(BaseModel):
-    """Base of every config: unknown keys are errors, values are immutable, numbers are finite.
+    """Base of every config: unknown keys are errors, values are immutable, numbers are finite and strict.
 
     A config that needs infinities (an open-ended range) sets ``allow_inf_nan=True`` in its own
-    ``model_config``. Booleans are refused where a number is expected (pydantic would read
-    ``true`` as 1).
+    ``model_config``. Numbers are strict, as configs come from JSON files: where a number is
+    expected, a boolean (pydantic would read ``true`` as 1) and a string (``"0.2"``) are refused,
+    and an integer field refuses a float (``16.0``, ``1e12``); a float field takes an integer.
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False)
@@ -37,10 +39,12 @@ class ConfigModel(BaseModel):
 
     @field_validator("*", mode="before")
     @classmethod
-    def _no_bool_for_numbers(cls, value: Any, info: ValidationInfo) -> Any:
+    def _strict_numbers(cls, value: Any, info: ValidationInfo) -> Any:
         field = cls.model_fields.get(info.field_name or "")
-        if field is not None and _contains_bool(value) and _wants_number_not_bool(field.annotation):
-            raise ValueError("expected a number, not a boolean")
+        if field is not None:
+            problem = number_problem(field.annotation, value)
+            if problem:
+                raise ValueError(problem)
         return value
 
     @property
@@ -57,17 +61,30 @@ def _leaf_types(annotation: Any) -> set[Any]:
     return set().union(*(_leaf_types(a) for a in args if a is not Ellipsis))
 
 
-def _wants_number_not_bool(annotation: Any) -> bool:
+def number_problem(annotation: Any, value: Any) -> str | None:
+    """Why `value` is not a strict number for a field annotated `annotation` (None if it is, or if no
+    number is expected). Only fields whose types are numbers (not also strings or booleans) are checked."""
     leaves = _leaf_types(annotation)
-    return bool not in leaves and (int in leaves or float in leaves)
+    if bool in leaves or not (int in leaves or float in leaves):
+        return None
+    kind = "a number" if float in leaves else "an integer"
+    if _contains(value, lambda v: isinstance(v, bool)):
+        return "expected a number, not a boolean"
+    if str not in leaves and not any(isinstance(leaf, str) for leaf in leaves) \
+            and _contains(value, lambda v: isinstance(v, str)):
+        return f"expected {kind}, not a string"
+    if float not in leaves and _contains(value, lambda v: isinstance(v, float) and math.isfinite(v)):
+        return "expected an integer, not a float"
+    return None
 
 
-def _contains_bool(value: Any) -> bool:
-    if isinstance(value, bool):
+def _contains(value: Any, hit: Callable[[Any], bool]) -> bool:
+    """Whether `value`, or an item of a list, tuple or mapping (values) inside it, satisfies `hit`."""
+    if hit(value):
         return True
     if isinstance(value, Mapping):
-        return any(_contains_bool(v) for v in value.values())
-    return isinstance(value, (list, tuple)) and any(_contains_bool(v) for v in value)
+        return any(_contains(v, hit) for v in value.values())
+    return isinstance(value, (list, tuple)) and any(_contains(v, hit) for v in value)
 
 
 class _ComponentMarker:

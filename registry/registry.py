@@ -126,19 +126,22 @@ class Registry:
         ordered = sorted(names)
         return [n for n in ordered if fnmatch.fnmatchcase(n, pattern)] if pattern else ordered
 
+    def is_builtin(self, name: str) -> bool:
+        """Whether `name` is registered in-process (a built-in), not offered by an entry-point plugin."""
+        return name in self._entries
+
     def __contains__(self, name: object) -> bool:
         return isinstance(name, str) and name in self.list()
 
     def get(self, name: str, path: str = "") -> Entry:
-        """The entry called `name`, loading its plugin on first use."""
-        plugin = self._plugins.info(name) if self._plugins is not None else None
+        """The entry called `name`, loading its plugin on first use.
+
+        A built-in always wins: a plugin that offers a built-in's name is refused (never imported)
+        and reported by `plugins()`, so a third-party package can never break a built-in.
+        """
         if name in self._entries:
-            if plugin is not None:
-                raise DuplicateEntryError(
-                    f"plugin {name!r} from distribution {plugin.distribution!r} clashes with the built-in "
-                    f"{self.kind} {name!r} ({self._entries[name].origin}); rename or uninstall the plugin"
-                )
             return self._entries[name]
+        plugin = self._plugins.info(name) if self._plugins is not None else None
         if plugin is not None:
             return self._plugins.load(name, self._entry_from_plugin)
         raise UnknownEntryError(self.kind, name, self.list(), path)
@@ -164,7 +167,8 @@ class Registry:
         infos = self._plugins.infos()
         for info in infos:
             if info.name in self._entries and info.error is None:
-                info.error = f"name clashes with the built-in {self.kind} {info.name!r}"
+                info.error = (f"refused: the name clashes with the built-in {self.kind} {info.name!r} "
+                              f"({self._entries[info.name].origin}), which is used instead; rename the entry point")
         return infos
 
     def refresh(self) -> None:
@@ -204,12 +208,13 @@ class Registry:
         data = dict(cfg)
         if "type" in data and not isinstance(data["type"], str):
             got = type(data["type"]).__name__
-            raise ConfigError([(f"{path}.type", f"must be a string naming a {self.kind}, got {got}")])
+            what = f"{_article(self.kind)} {self.kind}"
+            raise ConfigError([(f"{path}.type", f"must be a string naming {what}, got {got}")])
         type_name = data.pop("type", None)
         if type_name is None:
             typo = next((k for k in data if isinstance(k, str) and suggest(k, ["type"])), None)
             hint = f" (found {typo!r}: a typo of 'type'?)" if typo else ""
-            raise ConfigError([(path, f"missing the 'type' key naming a {self.kind}{hint}")])
+            raise ConfigError([(path, f"missing the 'type' key naming {_article(self.kind)} {self.kind}{hint}")])
         entry = self.get(type_name, path=f"{path}.type")
         return validate_entry_config(entry.config, copy.deepcopy(data), path, type_name)
 
@@ -248,3 +253,8 @@ class Registry:
 
     def __repr__(self) -> str:
         return f"Registry({self.kind!r}, {len(self._entries)} built-in entries)"
+
+
+def _article(word: str) -> str:
+    """'an' before a vowel, else 'a'."""
+    return "an" if word[:1].lower() in "aeiou" else "a"

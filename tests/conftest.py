@@ -1,12 +1,16 @@
-"""Shared fixtures: installing the fixture plugin distributions for real, into a temporary site dir."""
+"""Shared fixtures: the fixture plugin distributions installed for real into a temporary site dir, and a
+fabricated ZOD Frames tree (tests/fixtures/zod_tree.py) opened through the official devkit."""
 
 from __future__ import annotations
 
 import importlib
+import importlib.util
+import os
 import subprocess
 import sys
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -64,3 +68,46 @@ def with_plugin(plugin_site: Path) -> Iterator[Path]:
 def with_broken_plugin(broken_plugin_site: Path) -> Iterator[Path]:
     """The broken plugin importable for the duration of one test."""
     yield from _activate(broken_plugin_site)
+
+
+def _load_zod_tree() -> Any:
+    """tests/fixtures/zod_tree.py as a module (the tests are not a package)."""
+    spec = importlib.util.spec_from_file_location("zod_tree", FIXTURES / "zod_tree.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["zod_tree"] = module  # dataclasses look their module up by name
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="session")
+def zod_fixture() -> Any:
+    """The fabricator module: fabricate_zod(root, version), world_from_ego(t), EGO_FROM_LIDAR, OBJECTS."""
+    return _load_zod_tree()
+
+
+@pytest.fixture(scope="session")
+def zod_tree(tmp_path_factory: pytest.TempPathFactory, zod_fixture: Any) -> Any:
+    """A fabricated three-frame ZOD Frames tree (version mini), shared read-only by the session."""
+    return zod_fixture.fabricate_zod(tmp_path_factory.mktemp("zod") / "zod", "mini")
+
+
+def _tp_with_closed_stdout(argv: list[str], buffered: bool) -> subprocess.CompletedProcess[str]:
+    """`tp ARGV | head -0`: stdout is a pipe whose reader has gone before the first line."""
+    read_end, write_end = os.pipe()
+    os.close(read_end)
+    env = dict(os.environ)
+    env.pop("PYTHONUNBUFFERED", None)
+    if not buffered:
+        env["PYTHONUNBUFFERED"] = "1"
+    try:
+        return subprocess.run([str(Path(sys.executable).with_name("tp")), *argv], stdout=write_end,
+                              stderr=subprocess.PIPE, text=True, env=env, timeout=300)
+    finally:
+        os.close(write_end)
+
+
+@pytest.fixture
+def tp_with_closed_stdout() -> Any:
+    """Run the installed `tp` with a stdout nobody reads: tp_with_closed_stdout(argv, buffered)."""
+    return _tp_with_closed_stdout

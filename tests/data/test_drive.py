@@ -106,7 +106,7 @@ def test_bad_files_and_gaps_are_reported_by_name_and_the_rest_goes_on(tmp_path):
     reported = []
     got = list(drive.scans(on_issue=reported.append))
     assert [s.name for s in got] == ["000000.npy", "000001.npy", "000005.npy", "000006.npy", "000007.npy"]
-    assert [s.after_gap for s in got] == [False, False, True, False, True]
+    assert [s.after_gap for s in got] == [False, True, True, False, True]  # 000001 follows a dropped line
     assert len(got[2].scan.points) == 27  # the NaN rows dropped
     text = {str(i) for i in reported}
     assert reported == drive.issues

@@ -45,7 +45,7 @@ def test_round_trip_is_exact(tmp_path: Path) -> None:
 
 def test_interleaved_frames_blank_lines_and_integers(tmp_path: Path) -> None:
     rows = [GOOD, {**GOOD, "frame": "2", "class": "Pedestrian"}, "", "   ",
-            {**GOOD, "x": 1, "ignore": True}, {**GOOD, "ignore": False}]
+            {**GOOD, "x": 1, "ignore": True}, {**GOOD, "y": 3, "ignore": False}]  # a repeat of GOOD is refused
     got = read_boxes_jsonl(write_lines(tmp_path / "gt.jsonl", rows), "gt")
     assert list(got) == ["000001", "2"]
     np.testing.assert_array_equal(got["000001"].center[:, 0], [10.5, 1.0, 10.5])

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from registry import DuplicateEntryError, PluginLoadError
+from registry import PluginLoadError
 from tp_plugin.cli.main import main
 from tp_plugin.models.protocol import FrameBatch
 from tp_plugin.registries import MODELS, load_builtins
@@ -92,8 +92,7 @@ def test_broken_plugins_are_reported_and_never_break_builtins(with_broken_plugin
     errors = {p.name: p.error for p in MODELS.plugins()}
     assert "needs a package" in errors["broken_import"]
     assert "clashes with the built-in" in errors["pointpillars"]
-    with pytest.raises(DuplicateEntryError, match=r"tp-broken-plugin.*clashes with the built-in model 'pointpillars'"):
-        MODELS.get("pointpillars")
+    assert MODELS.get("pointpillars").source is None  # the clashing plugin is refused, the built-in is used
     MODELS.build(MODELS.preset_config("timepillars", "tiny"))  # other built-ins unaffected
 
 

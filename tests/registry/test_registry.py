@@ -98,7 +98,7 @@ def test_wrong_value_gives_pydantic_reason_with_path(regs):
     _, models = regs
     with pytest.raises(ConfigError, match=r"model\.backbone\.channels: Input should be greater than 0"):
         models.build({"type": "det", "backbone": {"type": "second", "channels": -1}})
-    with pytest.raises(ConfigError, match=r"model\.num_points: Input should be a valid integer"):
+    with pytest.raises(ConfigError, match=r"model\.num_points: expected an integer, not a string \(got 'many'\)"):
         models.build({"type": "det", "num_points": "many"})
 
 

@@ -12,15 +12,17 @@ from tp_plugin.train.config import apply_overrides, shipped_configs, validate_tr
 from .conftest import read_jsonl, small_config
 
 
-def test_shipped_configs_validate_for_all_three_models_and_both_presets() -> None:
+def test_shipped_configs_validate_for_all_three_models_and_every_preset() -> None:
     names = shipped_configs()
     assert names == sorted(f"{m}-{p}" for m in ("mf_pointpillars", "pointpillars", "timepillars")
-                           for p in ("lite-120m", "tiny"))
+                           for p in ("lite-120m", "tiny", "zod-120m"))
     from tp_plugin.train.config import CONFIG_DIR
 
     for name in names:
         cfg = validate_train_config(json.loads((CONFIG_DIR / f"{name}.json").read_text()))
-        assert cfg.model.type_name == name.rsplit("-", 2 if "lite" in name else 1)[0]
+        assert cfg.model.type_name == name.rsplit("-", 2 if name.endswith("-120m") else 1)[0]
+        data = {cfg.train_data.type_name, cfg.val_data.type_name}
+        assert data == ({"zod"} if "zod" in name else {"synthetic"}), name
 
 
 def test_set_overrides_are_checked_like_the_file() -> None:

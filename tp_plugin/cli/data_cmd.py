@@ -1,36 +1,20 @@
 """`tp data ACTION`: write drive data in `tp run --scans` format. Actions are listed in ACTIONS.
 
-`synthetic-drive` writes scenes of the synthetic world as a recorded drive, one scene per keyframe:
-
-    OUT/<frame id>-past02.npy, <frame id>-past01.npy, <frame id>.npy   float32 (N, 4) scans, oldest first
-    OUT/poses.jsonl          file, timestamp, pose (world <- ego) per scan; scene k starts at 100 k s,
-                             so `tp run` resets its state between scenes (time gap)
-    OUT/ground_truth.jsonl   each keyframe's boxes under its frame id (the stem `tp run` gives its
-                             detections), with the training evaluation's ignore flags; a keyframe with
-                             no box is a frame-only line
-    OUT/drive.json           what was written: split, seed, frames, scans per frame, lidar, world config
-
-The folder is built next to OUT and renamed into place at the end, so OUT is complete or absent.
+`synthetic-drive` writes scenes of the synthetic world, `zod-to-scans` frames of ZOD (through the
+devkit), one keyframe each: its past scans and the keyframe as `.npy` files, `poses.jsonl`,
+`ground_truth.jsonl` with the keyframe's boxes and ignore flags, and `drive.json` (the layout is
+tp_plugin.data.drive_writer's). `tp run --scans OUT` then streams it and `tp eval --gt-frames-only`
+scores the keyframes.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import shutil
-import tempfile
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 from .errors import CLIError
-
-DRIVE_FORMAT = 1
-SCENE_SPACING_S = 100.0
-"""Seconds between the first scans of consecutive scenes: far beyond any break policy's time gap."""
-
-DRIVE_FILE, GT_FILE = "drive.json", "ground_truth.jsonl"
 
 
 def register(sub: Any) -> None:
@@ -69,8 +53,30 @@ def register_synthetic_drive(actions: Any) -> None:
     p.set_defaults(func=run_synthetic_drive)
 
 
-ACTIONS: tuple[Callable[[Any], None], ...] = (register_synthetic_drive,)
-"""One register(actions) per `tp data` action; a new action (e.g. zod-to-scans) adds its function here."""
+def register_zod_to_scans(actions: Any) -> None:
+    p = actions.add_parser(
+        "zod-to-scans", help="ZOD frames (keyframe + past sweeps) as a recorded drive, with keyframe ground truth",
+        description="Reads ZOD Frames through the official devkit and writes the chosen frames as one recorded "
+                    "drive: per frame its past sweeps (chosen by time) and the keyframe in the ego frame, "
+                    "poses.jsonl from the frame's ego motion, and ground_truth.jsonl with the keyframe's boxes "
+                    "(classes mapped as the zod dataset maps them, unclear and other classes as ignore boxes).")
+    p.add_argument("--root", required=True, metavar="PATH", help="ZOD dataset folder (trainval-frames-*.json, "
+                   "single_frames/)")
+    p.add_argument("--version", choices=["full", "mini"], default="full", help="devkit version (default full)")
+    p.add_argument("--split", choices=["train", "val"], default="val", help="devkit split (default val)")
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--frame", dest="frame_ids", action="append", metavar="ID",
+                       help="a ZOD frame id (repeat for several); default: the split's first --frames frames")
+    which.add_argument("--frames", type=int, default=None, metavar="N",
+                       help="the first N frames of the split, sorted by id (default 1)")
+    p.add_argument("--past", type=int, default=10, metavar="K", help="past sweeps per frame (default 10, at most 10)")
+    p.add_argument("--out", required=True, metavar="FOLDER", help="a new (or empty) folder to write")
+    p.add_argument("--quiet", action="store_true", help="no line per frame, only the summary")
+    p.set_defaults(func=run_zod_to_scans)
+
+
+ACTIONS: tuple[Callable[[Any], None], ...] = (register_synthetic_drive, register_zod_to_scans)
+"""One register(actions) per `tp data` action."""
 
 
 # -- synthetic-drive ----------------------------------------------------------------------------
@@ -90,19 +96,97 @@ def run_synthetic_drive(args: argparse.Namespace) -> int:
         raise CLIError(f"--scans-per-frame must be in [1, {limit}] (the keyframe and up to num_past = "
                        f"{limit - 1} past scans), got {args.scans_per_frame}")
 
-    def progress(k: int, frame_id: str, points: int, boxes: Any) -> None:
-        if not args.quiet:
-            print(f"scene {k + 1}/{args.frames} {frame_id}: {args.scans_per_frame} scans, {points} points, "
-                  f"{len(boxes)} boxes ({int(boxes.ignore.sum())} ignored)", flush=True)
+    from tp_plugin.data.drive_writer import DriveFrame
 
-    try:
-        info = write_synthetic_drive(dataset, out, range(args.start, args.start + args.frames),
-                                     args.scans_per_frame, lidar=args.lidar, progress=progress)
-    except OSError as exc:
-        raise CLIError(f"--out: cannot write {out} ({exc.strerror or exc})") from None
+    indices = range(args.start, args.start + args.frames)
+
+    def frames() -> Iterator[DriveFrame]:
+        for index in indices:
+            rendered = dataset.render(index).frame  # boxes with the ignore rule over all 1 + num_past scans
+            scans = [*rendered.past[: args.scans_per_frame - 1][::-1], rendered.key]
+            yield DriveFrame(rendered.frame_id, scans, rendered.boxes)
+
+    s = dataset.settings
+    description = {"source": "synthetic", "split": s.split, "seed": s.seed, "lidar": args.lidar,
+                   "start": args.start, "scans_per_frame": args.scans_per_frame,
+                   "ignore_rule": f"a box with no point in any of the keyframe's 1 + num_past ({s.num_past}) scans",
+                   "world": {k: v for k, v in dataset.config.items() if k != "num_frames"}}
+    info = _write(out, frames(), description, args, "scene", len(indices))
     print(f"wrote {info['frames']} scene(s) ({info['scans']} scans, {info['boxes']} keyframe boxes, "
           f"{info['ignored']} ignored) to {out}")
     return 0
+
+
+# -- zod-to-scans -------------------------------------------------------------------------------
+def run_zod_to_scans(args: argparse.Namespace) -> int:
+    from registry import ConfigError
+    from tp_plugin.data.drive_writer import DriveFrame
+    from tp_plugin.data.types import FrameError
+    from tp_plugin.registries import DATASETS, load_builtins
+
+    out = _check_new_folder(Path(args.out), "--out")
+    if not 0 <= args.past <= 10:
+        raise CLIError(f"--past must be in [0, 10] (ZOD records about 1 s of sweeps at 10 Hz), got {args.past}")
+    if args.frames is not None and args.frames < 1:
+        raise CLIError(f"--frames must be >= 1, got {args.frames}")
+    load_builtins()
+    cfg = {"type": "zod", "root": args.root, "version": args.version, "split": args.split, "num_past": args.past}
+    try:
+        dataset = DATASETS.build(cfg)
+    except ConfigError as exc:
+        raise CLIError(" ".join(str(exc).split())) from None
+    indices = _zod_indices(dataset, args.frame_ids, args.frames or 1, args.split)
+
+    def frames() -> Iterator[DriveFrame]:
+        for index in indices:
+            try:
+                frame = dataset.frame(index)
+            except FrameError as exc:
+                raise CLIError(str(exc)) from None
+            yield DriveFrame(frame.frame_id, [*frame.past[::-1], frame.key], frame.boxes)
+
+    s = dataset.settings
+    description = {"source": "zod", "root": str(Path(args.root).absolute()), "version": s.version, "split": s.split,
+                   "past": s.num_past, "x_range": list(s.x_range), "y_range": list(s.y_range),
+                   "class_map": dict(s.class_map),
+                   "ignore_rule": "unclear objects of the three classes; every other class as a don't-care box "
+                                  "of every class (the zod dataset's class_map)"}
+    info = _write(out, frames(), description, args, "frame", len(indices))
+    print(f"wrote {info['frames']} ZOD frame(s) ({info['scans']} scans, {info['boxes']} keyframe boxes, "
+          f"{info['ignored']} ignored) to {out}")
+    return 0
+
+
+def _zod_indices(dataset: Any, frame_ids: list[str] | None, count: int, split: str) -> list[int]:
+    """Dataset indices of the requested frame ids (zero-padded to six digits), or the first `count`."""
+    if not frame_ids:
+        return list(range(min(count, len(dataset))))
+    position = {fid: i for i, fid in enumerate(dataset.ids)}
+    indices = []
+    for raw in frame_ids:
+        fid = raw.strip().zfill(6)
+        if fid not in position:
+            raise CLIError(f"--frame {raw}: no frame {fid} in the {split} split ({len(dataset)} frames, e.g. "
+                           f"{', '.join(dataset.ids[:3])})")
+        indices.append(position[fid])
+    return indices
+
+
+def _write(out: Path, frames: Iterator[Any], description: dict[str, Any], args: argparse.Namespace, noun: str,
+           total: int) -> dict[str, Any]:
+    """write_drive with a line per frame unless --quiet, and one-line errors."""
+    from tp_plugin.data.drive_writer import write_drive
+
+    def progress(k: int, frame: Any) -> None:
+        if not args.quiet:
+            points = sum(len(scan.points) for scan in frame.scans)
+            print(f"{noun} {k + 1}/{total} {frame.frame_id}: {len(frame.scans)} scans, {points} points, "
+                  f"{len(frame.boxes)} boxes ({int(frame.boxes.ignore.sum())} ignored)", flush=True)
+
+    try:
+        return write_drive(out, frames, description, progress)
+    except OSError as exc:
+        raise CLIError(f"--out: cannot write {out} ({exc.strerror or exc})") from None
 
 
 def _check_new_folder(out: Path, flag: str) -> Path:
@@ -126,68 +210,3 @@ def synthetic_dataset(lidar: str, split: str, seed: int, num_frames: int) -> Any
     return DATASETS.build(cfg)
 
 
-def scan_names(frame_id: str, scans_per_frame: int) -> list[str]:
-    """File names of a scene's scans, oldest first: `<id>-pastKK.npy` ..., then the keyframe `<id>.npy`."""
-    return [f"{frame_id}-past{back:02d}.npy" if back else f"{frame_id}.npy"
-            for back in range(scans_per_frame - 1, -1, -1)]
-
-
-def write_synthetic_drive(dataset: Any, out: Path, indices: Sequence[int], scans_per_frame: int, *,
-                          lidar: str, progress: Callable[[int, str, int, Any], None] | None = None) -> dict[str, Any]:
-    """Write scenes `indices` of `dataset` as a drive folder `out` (see the module docstring); drive.json's data.
-
-    Ground truth is `dataset.render(i)`'s keyframe boxes, so the ignore rule is the dataset's own over
-    the keyframe's 1 + num_past scans, whatever `scans_per_frame` is.
-    """
-    import numpy as np
-
-    from tp_plugin.eval.jsonl import write_boxes_jsonl
-
-    s = dataset.settings
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.absolute().parent))
-    try:
-        os.chmod(tmp, 0o777 & ~_umask())
-        poses, truth, totals = [], {}, {"scans": 0, "points": 0}
-        for k, index in enumerate(indices):
-            rendered = dataset.render(index).frame
-            scans = [*rendered.past[: scans_per_frame - 1][::-1], rendered.key]  # oldest first
-            for j, (name, scan) in enumerate(zip(scan_names(rendered.frame_id, scans_per_frame), scans, strict=True)):
-                np.save(tmp / name, np.ascontiguousarray(scan.points[:, :4], dtype=np.float32), allow_pickle=False)
-                stamp = round(SCENE_SPACING_S * k + j * s.scan_period, 6)
-                poses.append({"file": name, "timestamp": stamp, "pose": np.asarray(scan.pose, np.float64).tolist()})
-                totals["points"] += len(scan.points)
-            totals["scans"] += len(scans)
-            truth[rendered.frame_id] = rendered.boxes
-            if progress is not None:
-                progress(k, rendered.frame_id, sum(len(scan.points) for scan in scans), rendered.boxes)
-        (tmp / "poses.jsonl").write_text("".join(json.dumps(p) + "\n" for p in poses), encoding="utf-8")
-        write_boxes_jsonl(tmp / GT_FILE, truth)
-        info = drive_info(dataset, list(indices), scans_per_frame, lidar, truth, totals)
-        (tmp / DRIVE_FILE).write_text(json.dumps(info, indent=2) + "\n", encoding="utf-8")
-        os.replace(tmp, out)  # an empty `out` folder is replaced; a non-empty one raises OSError
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return info
-
-
-def drive_info(dataset: Any, indices: list[int], scans_per_frame: int, lidar: str, truth: dict[str, Any],
-               totals: dict[str, int]) -> dict[str, Any]:
-    """drive.json: how the drive was made and what it holds."""
-    s = dataset.settings
-    return {
-        "format": DRIVE_FORMAT, "source": "synthetic", "split": s.split, "seed": s.seed, "lidar": lidar,
-        "start": indices[0] if indices else 0, "frames": len(indices), "scans_per_frame": scans_per_frame,
-        "scans": totals["scans"], "points": totals["points"],
-        "boxes": sum(len(b) for b in truth.values()), "ignored": sum(int(b.ignore.sum()) for b in truth.values()),
-        "scene_spacing_s": SCENE_SPACING_S, "keyframes": list(truth),
-        "ignore_rule": f"a box with no point in any of the keyframe's 1 + num_past ({s.num_past}) scans",
-        "world": {k: v for k, v in dataset.config.items() if k != "num_frames"},
-        "files": {"poses": "poses.jsonl", "ground_truth": GT_FILE},
-    }
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask

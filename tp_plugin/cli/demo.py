@@ -6,7 +6,11 @@
 4. check onnxruntime against torch on fresh random inputs and on a 10-scan stream, state carried;
 5. stream the drive through the exported graphs (StreamingDetector, the state reset between scenes),
    run PointPillars in torch on the same keyframes, and score both per distance bin;
-6. draw the keyframe with the most far objects in bird's-eye view: ground truth green, detections magenta.
+6. draw the keyframe with the most far objects in bird's-eye view: ground truth green, detections magenta
+   (skipped with a message on a core install without matplotlib, the `viz` extra).
+
+DIR is written all at once: the demo works in a hidden sibling folder and renames it onto DIR at
+the end, so a failure or Ctrl-C leaves no partial folder (an earlier demo's DIR stays as it was).
 """
 
 from __future__ import annotations
@@ -122,10 +126,18 @@ def run(args: argparse.Namespace) -> int:
         if not isinstance(entry.train_config.get("val_data"), dict):
             raise CLIError(f"weights {entry.name!r}: their index entry has no train_config.val_data to draw "
                            "the demo drive from")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise CLIError(f"--out {out}: cannot create the folder ({exc.strerror or exc})") from None
+    from tp_plugin.export.staging import DestinationError, StagedDir
+
     from .demo_steps import Demo
 
-    return Demo(args, out, *entries).run()
+    staged = StagedDir(out, check=_check_out)
+    try:
+        with staged as work:
+            demo = Demo(args, work, *entries, final=out)
+            code = demo.run()
+            staged.publish()
+    except DestinationError as exc:
+        raise CLIError(f"--out: cannot create the folder: {exc}") from None
+    if demo.failure is not None:  # the folder is complete; the demo's own check failed
+        raise demo.failure
+    return code

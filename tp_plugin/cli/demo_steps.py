@@ -16,11 +16,15 @@ from .weights_cmd import build
 
 
 class Demo:
-    """One demo run into `out`; `run()` prints each step and returns the exit code."""
+    """One demo run into `out` (a staging folder that becomes `final`); `run()` prints each step and returns
+    the exit code, keeping a failed parity check in `failure` for the caller to raise once the folder is in place."""
 
-    def __init__(self, args: argparse.Namespace, out: Path, entry: Any, base_entry: Any) -> None:
+    def __init__(self, args: argparse.Namespace, out: Path, entry: Any, base_entry: Any,
+                 final: Path | None = None) -> None:
         self.args, self.out, self.entry, self.base_entry = args, out, entry, base_entry
+        self.final = out if final is None else final
         self.seconds: dict[str, float] = {}
+        self.failure: CLIError | None = None
 
     def _step(self, number: int, text: str) -> float:
         print(f"[{number}/6] {text}", flush=True)
@@ -37,7 +41,7 @@ class Demo:
         # onnxruntime's threads for the cores on a small machine
         torch.set_num_threads(1)
         start = time.perf_counter()
-        args, out = self.args, self.out
+        args, out, final = self.args, self.out, self.final
 
         t0 = self._step(1, f"loading the shipped weights {args.weights} and {d.BASELINE} (sha256 checked)")
         entry, base_entry = self.entry, self.base_entry
@@ -74,7 +78,7 @@ class Demo:
             "baseline": {"weights": base_entry.name, "sha256": base_entry.sha256}, "parameters": params,
             "drive": {"split": "val", "seed": args.seed, "scenes": len(frames), "scans_per_scene": d.SCANS,
                       "points_per_scan": int(points), "annotated_objects": boxes},
-            "export": {"directory": str(result.directory), "target": d.TARGET, "verdict": result.report.verdict,
+            "export": {"directory": str(final / "export"), "target": d.TARGET, "verdict": result.report.verdict,
                        "counts": result.report.counts(), "dla_share": result.report.summary.get("dla_share"),
                        "files": result.manifest["files"]},
             "parity": {"passed": parity.passed, "tolerance": parity.tolerance, "steps": parity.steps,
@@ -87,7 +91,7 @@ class Demo:
             "documented_test_metrics": {"TimePillars": {"NDS": entry.metrics["NDS"], "mAP": entry.metrics["mAP"]},
                                         "PointPillars": {"NDS": base_entry.metrics["NDS"],
                                                          "mAP": base_entry.metrics["mAP"]}},
-            "files": {name: str(out / name) for name in d.OUTPUTS},
+            "files": {name: str(final / name) for name in d.OUTPUTS if png is not None or name != "bev.png"},
             "seconds": {**self.seconds, "total": total},
         }
         from tp_plugin.export.manifest import write_json_atomic
@@ -100,7 +104,7 @@ class Demo:
               f"{'ok' if parity.passed else 'FAILED'} (worst {parity.worst.relative:.1e} relative); on the drive NDS "
               f"{tp['NDS']:.3f}, mAP {tp['mAP']:.3f} (PointPillars {rows['PointPillars']['mAP']:.3f}); "
               f"{summary['runtime']['median_ms']:.0f} ms per scan on onnxruntime; {total:.0f} s in all.")
-        print(f"wrote to {out}/:")
+        print(f"wrote to {final}/:")
         for name, what in (("export/", "encoder.onnx, dense.onnx, manifest.json (the shipped model)"),
                            ("bev.png", "BEV picture: points, ground truth (green), detections (magenta)"),
                            ("predictions.jsonl", "TimePillars detections of every keyframe (tp eval format)"),
@@ -108,10 +112,12 @@ class Demo:
                            ("ground_truth.jsonl", "the synthetic ground truth (tp eval --gt ... --pred ...)"),
                            ("lint_dense.txt", "the linter's report of dense.onnx"),
                            ("summary.md", "this summary (also summary.json)")):
-            print(f"  {name:<31} {what}")
-        print(f"  (picture: {png})")
+            if png is not None or name != "bev.png":
+                print(f"  {name:<31} {what}")
+        print(f"  (picture: {final / 'bev.png'})" if png is not None else f"  (no picture: {NO_PICTURE})")
         if not parity.passed:
-            raise CLIError(f"onnxruntime and torch disagree: {parity.to_text()}", code=1)
+            self.failure = CLIError(f"onnxruntime and torch disagree: {parity.to_text()}", code=1)
+            return 1
         return 0
 
     def _export(self, model: Any, entry: Any) -> tuple[Any, str]:
@@ -154,10 +160,15 @@ class Demo:
         self._done("score", t0)
         return rows, {"TimePillars": tp_pred, "PointPillars": pp_pred}, gt, ms
 
-    def _picture(self, frames: list[Any], gt: dict, predictions: dict, entry: Any) -> Path:
+    def _picture(self, frames: list[Any], gt: dict, predictions: dict, entry: Any) -> Path | None:
+        """bev.png of the keyframe with the most far objects; None (and a message) without matplotlib."""
+        t0 = self._step(6, "drawing the keyframe with the most far objects in bird's-eye view")
+        if not has_matplotlib():
+            print(f"      skipped: {NO_PICTURE}", flush=True)
+            self._done("png", t0)
+            return None
         from tp_plugin.viz import render_bev
 
-        t0 = self._step(6, "drawing the keyframe with the most far objects in bird's-eye view")
         k = d.far_keyframe(frames)
         frame = frames[k]
         pred = predictions["TimePillars"][frame.frame_id]
@@ -168,6 +179,18 @@ class Demo:
                                f"detections >= {d.SHOW_SCORE}")
         self._done("png", t0)
         return png
+
+
+NO_PICTURE = "matplotlib is not installed (the `viz` extra: pip install 'tp-plugin[viz]'); everything else is done"
+
+
+def has_matplotlib() -> bool:
+    """Whether matplotlib (the `viz` extra, which draws bev.png) can be imported."""
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        return False
+    return True
 
 
 def summary_markdown(s: dict[str, Any], lint_text: str, parity_text: str) -> str:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 
@@ -25,3 +26,14 @@ def check_output(path: str | os.PathLike[str], flag: str) -> Path:
     if not out.parent.is_dir():
         raise CLIError(f"{flag}: folder {out.parent} does not exist")
     return out
+
+
+def drop_stdout() -> None:
+    """Point stdout at /dev/null once its reader has gone (`| head`): later writes and the final flush pass."""
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):  # not a real file (captured output)
+        return
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, fd)
+    os.close(devnull)

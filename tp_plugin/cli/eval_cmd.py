@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -40,7 +41,8 @@ def register(sub: Any) -> None:
     weights.add_argument("--weights", metavar="NAME",
                          help="shipped pretrained weights (see `tp weights`); --model and --preset default to theirs")
     model.add_argument("--data", metavar="NAME", help="registered dataset, e.g. synthetic")
-    model.add_argument("--data-preset", metavar="NAME", help="dataset preset, e.g. fast for synthetic")
+    model.add_argument("--data-preset", metavar="NAME", help="dataset preset, e.g. fast for synthetic, mini for zod")
+    model.add_argument("--root", metavar="PATH", help="dataset folder of a dataset read from disk (zod)")
     model.add_argument("--split", default="val", help="dataset split (default val)")
     model.add_argument("--frames", type=int, default=32, metavar="N", help="frames to evaluate (default 32)")
     model.add_argument("--batch-size", type=int, default=1, metavar="B")
@@ -72,6 +74,8 @@ def run(args: argparse.Namespace) -> int:
         if getattr(args, opt, None) is not None:
             check_output(getattr(args, opt), f"--{opt.replace('_', '-')}")
     model_mode = any(getattr(args, a, None) is not None for a in MODEL_ARGS)
+    if args.root is not None and args.data is None:
+        raise CLIError("--root names the folder of a --data dataset (e.g. --data zod --root PATH)")
     gt, pred = _run_model(args) if model_mode else _read_files(args)
     unmatched = [f for f in pred if f not in gt]
     if pred and len(unmatched) == len(pred):
@@ -83,6 +87,11 @@ def run(args: argparse.Namespace) -> int:
         result = evaluate(gt, pred, EvalSettings(max_range=args.max_range))
     except ValueError as exc:
         raise CLIError(str(exc)) from None
+    if args.json is not None:  # written before anything is printed: a reader that stops early (`| head`) loses nothing
+        try:
+            write_json(args.json, result)
+        except OSError as exc:
+            raise CLIError(f"--json: cannot write {args.json} ({exc.strerror or exc})") from None
     print(format_report(result))
     if unmatched:
         print(f"note: {len(unmatched)} prediction frame(s) are not in the ground truth; their predictions "
@@ -91,10 +100,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"note: --gt-frames-only: {left_out} prediction frame(s) not in the ground truth left out",
               file=sys.stderr)
     if args.json is not None:
-        try:
-            write_json(args.json, result)
-        except OSError as exc:
-            raise CLIError(f"--json: cannot write {args.json} ({exc.strerror or exc})") from None
         print(f"wrote {args.json}")
     return 0
 
@@ -170,12 +175,21 @@ def _run_model(args: argparse.Namespace) -> tuple[dict, dict]:
     count = min(args.frames, len(dataset))
     print(f"running {args.model}{'/' + args.preset if args.preset else ''} on {count} {args.data} "
           f"{args.split} frame(s) ...", file=sys.stderr)
-    gt, pred = predict_frames(model, (dataset[i] for i in range(count)), post, args.batch_size, device,
+    skipped: list[str] = []
+    gt, pred = predict_frames(model, readable_frames(dataset, count, skipped), post, args.batch_size, device,
                               past_scans=args.past_scans)
+    if skipped:
+        print(f"note: skipped {len(skipped)} unreadable frame(s) of {count}: {'; '.join(skipped[:3])}"
+              f"{' ...' if len(skipped) > 3 else ''}", file=sys.stderr)
+    if not gt:
+        raise CLIError(f"none of the {count} {args.data} frame(s) could be read")
+    saved = []
     for target, boxes in ((args.save_gt, gt), (args.save_pred, pred)):
         if target is not None:
             write_boxes_jsonl(target, boxes)
-            print(f"wrote {target}")
+            saved.append(target)
+    for target in saved:  # both files are written before either line is printed
+        print(f"wrote {target}")
     return gt, pred
 
 
@@ -207,10 +221,26 @@ def _build_dataset(args: argparse.Namespace, model: Any) -> Any:
         cfg = reg.preset_config(args.data, args.data_preset) if args.data_preset else reg.default_config(args.data)
         overrides = {"split": args.split, "num_frames": args.frames,
                      "x_range": list(model.grid.x_range), "y_range": list(model.grid.y_range)}
+        if args.root is not None:
+            if "root" not in cfg:
+                raise CLIError(f"--root: dataset {args.data!r} is not read from a folder")
+            overrides["root"] = args.root
         cfg.update({k: v for k, v in overrides.items() if k in cfg})
         return reg.build(cfg)
     except (RegistryError, ConfigError) as exc:
         raise CLIError(_first_error(exc)) from None
+
+
+def readable_frames(dataset: Any, count: int, skipped: list[str]) -> Iterator[Any]:
+    """Frames 0 .. count-1 of `dataset`; one that cannot be read (FrameError) is left out, its message
+    appended to `skipped`."""
+    from tp_plugin.data.types import FrameError
+
+    for i in range(count):
+        try:
+            yield dataset[i]
+        except FrameError as exc:
+            skipped.append(str(exc))
 
 
 def _first_error(exc: Exception) -> str:

@@ -1,7 +1,10 @@
 """`tp export MODEL --out DIR`: encoder.onnx + dense.onnx, linted for the target, shipped with a manifest.
 
 Exit 0: DIR holds the two graphs and manifest.json. Exit 1: dense.onnx fails the target's lint;
-the report is printed and nothing is written. Exit 2: bad input (one line on stderr).
+the report is printed and nothing is written. Exit 2: bad input (one line on stderr). Exit 130:
+interrupted (Ctrl-C), nothing written. Without --checkpoint or --weights the weights are the model's
+random initialisation from `UNTRAINED_SEED` (so two such exports are identical), and the printout
+and the manifest (``"untrained": true``) say so.
 """
 
 from __future__ import annotations
@@ -11,6 +14,9 @@ from pathlib import Path
 from typing import Any
 
 from .errors import CLIError
+
+UNTRAINED_SEED = 0
+"""The torch seed of the random initialisation exported when no weights are given."""
 
 
 def register(sub: Any) -> None:
@@ -96,20 +102,34 @@ def run(args: argparse.Namespace) -> int:
         from tp_plugin.models.weights import saved_model_config
 
         saved = None if args.preset or args.config else saved_model_config(args.checkpoint, args.model)
-        model = registries.MODELS.build(saved if saved is not None
-                                        else model_config(args.model, args.preset, args.config))
+        config = saved if saved is not None else model_config(args.model, args.preset, args.config)
         checkpoint = args.checkpoint
         if checkpoint:
+            model = registries.MODELS.build(config)
             load_checkpoint(model, checkpoint)
+        else:
+            model = build_untrained(config)
+    init_seed = None if checkpoint or args.weights else UNTRAINED_SEED
     result = ship(model, out, target=target, allow_gpu_fallback=args.allow_gpu_fallback, preset=args.preset,
-                  opset=opset, checkpoint=checkpoint, weights=args.weights)
+                  opset=opset, checkpoint=checkpoint, weights=args.weights, init_seed=init_seed)
     print(format_result(result, args.model, args.preset))
     return 0
 
 
+def build_untrained(config: dict[str, Any], seed: int = UNTRAINED_SEED) -> Any:
+    """The model of `config` with its random initialisation drawn from `seed` (torch's global RNG is kept)."""
+    import torch
+
+    from tp_plugin import registries
+
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return registries.MODELS.build(config)
+
+
 def ship(model: Any, out: str | Path, *, target: str | None = None, allow_gpu_fallback: bool = False,
          preset: str | None = None, opset: int | None = None, checkpoint: str | Path | None = None,
-         weights: str | None = None) -> Any:
+         weights: str | None = None, init_seed: int | None = None) -> Any:
     """export() through the ship gate, its refusals as CLIError: exit 1 on a lint fail or export failure."""
     from constraints.errors import LintError, TargetError
     from tp_plugin.export import DEFAULT_TARGET, OPSET, DestinationError, ExportFailure, export
@@ -117,7 +137,8 @@ def ship(model: Any, out: str | Path, *, target: str | None = None, allow_gpu_fa
     target = target or DEFAULT_TARGET
     try:
         return export(model, out, target=target, allow_gpu_fallback=allow_gpu_fallback, preset=preset,
-                      opset=OPSET if opset is None else opset, checkpoint=checkpoint, weights=weights)
+                      opset=OPSET if opset is None else opset, checkpoint=checkpoint, weights=weights,
+                      init_seed=init_seed)
     except LintError as exc:
         print(exc.report.to_text())
         raise CLIError(f"refused: dense.onnx fails {target} ({exc.report.counts()['error']} error(s)); "
@@ -147,6 +168,8 @@ def format_result(result: Any, name: str, preset: str | None) -> str:
 
     m = result.manifest
     weights = f" with weights {m['weights']}" if m.get("weights") else ""
+    if m.get("untrained"):
+        weights = f" with UNTRAINED weights (random initialisation, seed {m['init_seed']})"
     lines = [f"exported {name}{f' (preset {preset})' if preset else ''}{weights} to {result.directory}"]
     for file, spec in m["graphs"].items():
         size = m["files"][file]["bytes"] / 1e6
@@ -157,5 +180,9 @@ def format_result(result: Any, name: str, preset: str | None) -> str:
                  f"{counts['warning']} warnings, {counts['info']} info)"
                  + (" with GPU fallback allowed" if m["allow_gpu_fallback"] else ""))
     lines.append(f"manifest: {result.directory / 'manifest.json'}")
+    if m.get("untrained"):
+        lines.append("note: the weights are untrained (the manifest says \"untrained\": true): the graphs are for "
+                     "checking shapes, lint and latency only; pass --checkpoint FILE or --weights NAME to ship a "
+                     "trained model")
     return "\n".join(lines)
 

@@ -20,10 +20,11 @@ def _rows(reg: Any, pattern: str | None) -> list[dict[str, Any]]:
     rows = []
     for name in reg.list(pattern):
         plugin = plugins.get(name)
-        if plugin is not None:
+        if plugin is not None:  # a plugin that takes a built-in's name is listed as refused, then the built-in
             rows.append({"name": name, "source": plugin.distribution, "version": plugin.version,
                          "summary": "", "presets": [], "plugin": True, "error": plugin.error})
-            continue
+            if not reg.is_builtin(name):
+                continue
         entry = reg.get(name)
         rows.append({"name": name, "source": "tp-plugin" if entry.source is None else entry.source,
                      "version": entry.version, "summary": entry.summary, "presets": sorted(entry.presets),

@@ -8,7 +8,7 @@ import sys
 
 from tp_plugin import __version__
 
-from .errors import CLIError
+from .errors import CLIError, drop_stdout
 
 COMMANDS = (
     "list_cmd",
@@ -53,7 +53,9 @@ def main(argv: list[str] | None = None) -> int:
     from registry import RegistryError  # pydantic: imported once a command runs, not for --help
 
     try:
-        return int(args.func(args) or 0)
+        code = int(args.func(args) or 0)
+        sys.stdout.flush()  # a reader that has gone (`| head`) shows here, not in the interpreter's last flush
+        return code
     except CLIError as exc:
         print(f"tp {args.command}: error: {exc}", file=sys.stderr)
         return exc.code
@@ -63,7 +65,8 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"tp {args.command}: interrupted", file=sys.stderr)
         return 130
-    except BrokenPipeError:
+    except BrokenPipeError:  # the reader stopped early; commands write their files before they print
+        drop_stdout()
         return 0
 
 

@@ -15,7 +15,11 @@ import sys
 from collections.abc import Iterator
 from typing import Any
 
-from .errors import CLIError, check_output
+from .errors import CLIError, check_output, drop_stdout
+
+# the option that sets each BreakPolicy / PostprocessConfig field, for error messages
+FLAGS = {"max_time_gap_s": "--max-time-gap", "max_translation_m": "--max-translation",
+         "max_rotation_rad": "--max-rotation", "score_threshold": "--score-threshold"}
 
 
 def register(sub: Any) -> None:
@@ -70,7 +74,8 @@ def _detector(args: argparse.Namespace, directory: str) -> Any:
                                     {"score_threshold": args.score_threshold}))
     except ValidationError as exc:
         err = exc.errors()[0]
-        raise CLIError(f"--{str(err['loc'][0]).replace('_', '-')}: {err['msg']}") from None
+        field = str(err["loc"][0]) if err["loc"] else ""
+        raise CLIError(f"{FLAGS.get(field, '--' + field.replace('_', '-'))}: {err['msg']}") from None
     if args.threads is not None and args.threads < 1:
         raise CLIError(f"--threads must be >= 1, got {args.threads}")
     try:
@@ -136,6 +141,24 @@ class _Warnings:
             print(f"tp run: warning: {hidden} more warning(s) not shown (--quiet)", file=sys.stderr)
 
 
+class _Stdout:
+    """Lines on stdout that outlive their reader: once it has gone (`| head`), the rest goes to /dev/null."""
+
+    def __init__(self) -> None:
+        self.closed = False
+
+    def say(self, *lines: str) -> None:
+        if self.closed:
+            return
+        try:
+            for line in lines:
+                print(line)
+            sys.stdout.flush()
+        except BrokenPipeError:
+            drop_stdout()
+            self.closed = True
+
+
 def _directory(args: argparse.Namespace) -> str:
     """DIR, checked against --weights when both are given, or the cached export of --weights."""
     if args.weights is None:
@@ -166,7 +189,7 @@ def run(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(1)  # torch only decodes here; its spinning pool would slow onnxruntime's threads
     detector = _detector(args, directory)
-    warn = _Warnings(args.quiet)
+    warn, stdout = _Warnings(args.quiet), _Stdout()
     stream = _synthetic(args, detector) if drive is None else _drive_stream(drive, warn)
     predictions, truth, totals, resets = {}, {}, [], 0
     for name, scan, gt, after_gap in stream:
@@ -180,11 +203,13 @@ def run(args: argparse.Namespace) -> int:
         if info.reset and info.index > 0:
             warn(f"{name}: state reset ({info.reason})")
         if not args.quiet:
-            print(format_step(name, info))
+            stdout.say(format_step(name, info))
+        if stdout.closed and out is None and gt_out is None:
+            break  # the reader has gone (`| head`) and no file keeps the results: stop quietly
     warn.close()
     if not totals:
         raise CLIError(f"{args.scans}: no usable scans")
-    print(format_summary(detector, totals, resets, sum(len(b) for b in predictions.values())))
+    wrote = []  # the files first, then what is printed: a reader that stops early loses no result
     for path, flag, boxes, what in ((out, "--out", predictions, f"detections of {len(predictions)} frames"),
                                     (gt_out, "--gt", truth, "ground-truth boxes")):
         if path is None:
@@ -193,7 +218,8 @@ def run(args: argparse.Namespace) -> int:
             n = write_boxes_jsonl(path, boxes)
         except OSError as exc:
             raise CLIError(f"{flag}: cannot write {path} ({exc.strerror or exc})") from None
-        print(f"wrote {n} {what} to {path}")
+        wrote.append(f"wrote {n} {what} to {path}")
+    stdout.say(format_summary(detector, totals, resets, sum(len(b) for b in predictions.values())), *wrote)
     return 0
 
 

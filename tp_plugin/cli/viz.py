@@ -1,6 +1,7 @@
 """`tp viz`: a bird's-eye-view PNG of a keyframe with its past scans and boxes.
 
     tp viz --data synthetic [--split val] [--index I] [--pred PRED.jsonl] [--gt GT.jsonl] --out FILE.png
+    tp viz --data zod --root PATH [--preset mini] [--split val] [--index I] --out FILE.png
     tp viz --scans FOLDER [--index I] [--sensor-height H | --extrinsic E.json] [--pred ...] --out FILE.png
 """
 
@@ -29,7 +30,8 @@ def register(sub: Any) -> None:
     p.add_argument("--index", type=int, default=0, help="frame (or usable scan) index, default 0")
     p.add_argument("--split", default=None, help="dataset split: train, val or test")
     p.add_argument("--seed", type=int, default=None, help="dataset seed")
-    p.add_argument("--preset", default=None, help="dataset preset, e.g. fast (cheap LiDAR) or paper")
+    p.add_argument("--preset", default=None, help="dataset preset, e.g. fast (cheap LiDAR) or paper; mini for zod")
+    p.add_argument("--root", default=None, metavar="PATH", help="--data zod: the dataset folder")
     p.add_argument("--past", type=int, default=None, help="past scans to draw (default: all the frame has; "
                    "10 for --scans)")
     p.add_argument("--pred", metavar="PRED.jsonl", help="predictions to draw (dashed)")
@@ -93,7 +95,7 @@ def _from_dataset(args: argparse.Namespace) -> _Source:
     registries.load_builtins()
     reg = registries.DATASETS
     cfg = reg.preset_config(args.data, args.preset) if args.preset else reg.default_config(args.data)
-    for key in ("split", "seed"):
+    for key in ("split", "seed", "root"):
         value = getattr(args, key)
         if value is not None:
             if key not in cfg:
@@ -107,7 +109,12 @@ def _from_dataset(args: argparse.Namespace) -> _Source:
         raise CLIError(str(exc).replace("\n", "; ")) from None
     if not -len(ds) <= args.index < len(ds):
         raise CLIError(f"--index {args.index} is out of range: the dataset has {len(ds)} frames")
-    frame = ds[args.index]
+    from tp_plugin.data.types import FrameError
+
+    try:
+        frame = ds[args.index]
+    except FrameError as exc:
+        raise CLIError(str(exc)) from None
     past = frame.past if args.past is None else frame.past[: args.past]
     return frame.key, past, frame.boxes, frame.frame_id
 
@@ -116,8 +123,8 @@ def _from_drive(args: argparse.Namespace) -> _Source:
     """The chosen scan of a recorded drive and the scans before it (no boxes: a drive has none)."""
     from tp_plugin.data.drive import DriveError, RecordedDrive, load_extrinsic
 
-    if args.split or args.seed is not None or args.preset:
-        raise CLIError("--split, --seed and --preset apply to --data only")
+    if args.split or args.seed is not None or args.preset or args.root:
+        raise CLIError("--split, --seed, --preset and --root apply to --data only")
     try:
         extrinsic = load_extrinsic(args.extrinsic) if args.extrinsic else None
         drive = RecordedDrive(args.scans, sensor_height=args.sensor_height, extrinsic=extrinsic)
@@ -134,6 +141,8 @@ def _from_drive(args: argparse.Namespace) -> _Source:
         if count > args.index:
             break
     else:
+        if count == 0:  # every scan unreadable, empty or all NaN: as `tp run` says
+            raise CLIError(f"{args.scans}: no usable scans")
         raise CLIError(f"--index {args.index} is out of range: the drive has {count} readable scans")
     chosen = window[-1]
     past = [w.scan for w in reversed(list(window)[:-1])]

@@ -1,12 +1,13 @@
 """Data layer: typed scans, boxes and frames; transforms; data sources (the synthetic world, recorded drives).
 
-Importing this package registers the built-in datasets (`synthetic`) in tp_plugin.registries.DATASETS.
+Importing this package registers the built-in datasets (`synthetic`, `zod`) in tp_plugin.registries.DATASETS.
 """
 
 from .drive import DriveError, DriveIssue, DriveScan, RecordedDrive, ScanFileError, estimate_ground_z
 from .synthetic import LidarConfig, SyntheticConfig, SyntheticDataset, build_synthetic
 from .transforms import pose_from_xy_yaw, reduce_to_2d, relative_transform, transform_points
-from .types import CLASS_NAMES, BevGrid, Boxes, Frame, Scan, Sequence, class_id
+from .types import CLASS_NAMES, BevGrid, Boxes, Frame, FrameError, Scan, Sequence, class_id
+from .zod import ZodConfig, ZodDataset, ZodError, ZodFrameError
 
 __all__ = [
     "CLASS_NAMES",
@@ -16,6 +17,7 @@ __all__ = [
     "DriveIssue",
     "DriveScan",
     "Frame",
+    "FrameError",
     "LidarConfig",
     "RecordedDrive",
     "Scan",
@@ -23,6 +25,10 @@ __all__ = [
     "Sequence",
     "SyntheticConfig",
     "SyntheticDataset",
+    "ZodConfig",
+    "ZodDataset",
+    "ZodError",
+    "ZodFrameError",
     "build_synthetic",
     "class_id",
     "estimate_ground_z",

@@ -8,7 +8,8 @@ Scans recorded in a sensor frame are moved into the ego frame with an extrinsic 
 a mount height (a roof LiDAR's ground sits near z = -2 m) or a full 4x4. With an extrinsic the poses
 are read as world <- sensor (what LiDAR odometry gives) and turned into world <- ego, unless
 `pose_frame="ego"` says they already are. Problems are collected as DriveIssue(name, message) and
-never stop the rest of the drive: a bad line or file is skipped, a time gap is flagged.
+never stop the rest of the drive: a bad line or file is skipped, a time gap is flagged, and the scan
+after a dropped scan (a bad or missing pose line, an unusable file) starts a new sequence.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +28,10 @@ import numpy as np
 from .types import Scan
 
 POSES_FILE = "poses.jsonl"
+NPY_MAGIC = b"\x93NUMPY"
+# 100,000 km: no pose of a vehicle on Earth is further from its origin (UTM and ECEF stay below 1e7 m).
+MAX_POSE_TRANSLATION_M = 1e8
+_FILE_FIELD = re.compile(r'"file"\s*:\s*"([^"\\/]+\.npy)"')  # a scan's name in a line that is not JSON
 
 
 class DriveError(ValueError):
@@ -60,7 +66,7 @@ class DriveEntry:
     path: Path
     timestamp: float
     pose: np.ndarray
-    after_gap: bool  # the time since the previous usable line exceeds the gap threshold
+    after_gap: bool  # a time gap before it, or a dropped scan (a bad or missing pose line) just before it
 
 
 @dataclass(frozen=True)
@@ -99,6 +105,10 @@ def check_rigid(matrix: object, what: str, tol: float = 1e-3) -> np.ndarray:
         raise ValueError(f"{what} must be 4x4, got shape {m.shape}")
     if not np.isfinite(m).all():
         raise ValueError(f"{what} has non-finite entries")
+    far = float(np.abs(m[:3, 3]).max())
+    if far > MAX_POSE_TRANSLATION_M:
+        raise ValueError(f"{what} has a translation of {far:.3g} m, beyond {MAX_POSE_TRANSLATION_M:.0e} m "
+                         "(no position on Earth)")
     if not np.allclose(m[3], [0.0, 0.0, 0.0, 1.0], atol=tol):
         raise ValueError(f"{what} must have a last row of 0 0 0 1, got {m[3].tolist()}")
     r = m[:3, :3]
@@ -142,6 +152,47 @@ def estimate_ground_z(points: np.ndarray, near: float = 3.0, far: float = 30.0, 
     return float(np.median(sel))
 
 
+def read_npy(path: Path, name: str) -> np.ndarray:
+    """The array in a .npy file; ScanFileError (in plain words) for anything else. Never unpickles."""
+    try:
+        with path.open("rb") as fh:
+            head = fh.read(len(NPY_MAGIC))
+            if head != NPY_MAGIC:
+                raise ScanFileError(name, f"not a readable .npy array: {_not_npy(head)}")
+            fh.seek(0)
+            version = np.lib.format.read_magic(fh)
+            read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                           else np.lib.format.read_array_header_2_0)
+            shape, _, dtype = read_header(fh)
+    except ScanFileError:
+        raise
+    except FileNotFoundError:
+        raise ScanFileError(name, "file is missing") from None
+    except OSError as exc:
+        raise ScanFileError(name, f"cannot read it ({exc.strerror or exc})") from None
+    except Exception:  # numpy's header parser raises ValueError, SyntaxError or tokenize's TokenError on junk
+        raise ScanFileError(name, "not a readable .npy array: its .npy header is damaged") from None
+    if dtype.hasobject:
+        raise ScanFileError(name, "not a readable .npy array: it holds Python objects, which are never loaded "
+                                  "(save the points as a float32 (N, 4) array)")
+    try:
+        return np.asarray(np.load(path, allow_pickle=False))
+    except (OSError, ValueError, EOFError):
+        raise ScanFileError(name, f"not a readable .npy array: the file is cut short or damaged (its header "
+                                  f"promises {dtype} {shape})") from None
+
+
+def _not_npy(head: bytes) -> str:
+    """What a file that lacks the .npy header is instead, from its first bytes."""
+    if not head:
+        return "the file is empty"
+    if head.startswith(b"PK"):
+        return "a zip archive (.npz?), not a single .npy array"
+    if head.startswith(b"\x80"):
+        return "a Python pickle, which is never loaded"
+    return "it does not start with the .npy header (write scans with numpy.save)"
+
+
 class RecordedDrive:
     """Index of a drive folder; scans load lazily, in time order, skipping and reporting bad ones."""
 
@@ -166,6 +217,7 @@ class RecordedDrive:
         self.extrinsic = None if extrinsic is None else check_rigid(extrinsic, "extrinsic")
         self.pose_frame = pose_frame
         self.issues: list[DriveIssue] = []
+        self._skipped: set[str] = set()  # scans named by a skipped line: that line's report is the one message
         if not self.folder.is_dir():
             raise DriveError(f"{self.folder}: not a folder")
         poses = self.folder / POSES_FILE
@@ -185,8 +237,9 @@ class RecordedDrive:
 
     # -- poses.jsonl ------------------------------------------------------------------------------
     def _index(self, poses: Path, gap_factor: float) -> list[DriveEntry]:
-        rows: list[tuple[str, float, np.ndarray]] = []
+        rows: list[tuple[str, float, np.ndarray, bool]] = []  # name, stamp, pose, a scan dropped just before
         seen: set[str] = set()
+        dropped = False
         try:
             lines = poses.read_text(encoding="utf-8").splitlines()
         except (OSError, UnicodeDecodeError) as exc:
@@ -197,6 +250,7 @@ class RecordedDrive:
                 continue
             row = self._parse(line, where)
             if row is None:
+                dropped = True
                 continue
             name, stamp, pose = row
             if name in seen:
@@ -205,35 +259,57 @@ class RecordedDrive:
             if rows and not stamp > rows[-1][1]:
                 self._report(where, f"timestamp {stamp} of {name} is not after {rows[-1][1]} "
                                     f"({rows[-1][0]}); line skipped")
+                self._skipped.add(name)
+                dropped = True
                 continue
             seen.add(name)
-            rows.append((name, stamp, pose))
-        for path in sorted(self.folder.glob("*.npy")):
-            if path.name not in seen:
-                self._report(path.name, f"has no line in {POSES_FILE}; not used")
+            rows.append((name, stamp, pose, dropped))
+            dropped = False
+        self._unlisted(rows, seen)
         stamps = np.array([r[1] for r in rows])
         period = float(np.median(np.diff(stamps))) if len(rows) > 1 else math.inf
         entries = []
-        for k, (name, stamp, pose) in enumerate(rows):
+        for k, (name, stamp, pose, after_drop) in enumerate(rows):
             gap = k > 0 and stamp - rows[k - 1][1] > gap_factor * period
             if gap:
                 self._report(name, f"time gap of {stamp - rows[k - 1][1]:.3f} s after {rows[k - 1][0]} "
                                    f"(scan period {period:.3f} s)")
-            entries.append(DriveEntry(name, self.folder / name, stamp, self._ego_pose(pose), gap))
+            entries.append(DriveEntry(name, self.folder / name, stamp, self._ego_pose(pose),
+                                      gap or (k > 0 and after_drop)))
         return entries
+
+    def _unlisted(self, rows: list[tuple[str, float, np.ndarray, bool]], seen: set[str]) -> None:
+        """Report the .npy files no line names; where the names sort in time order, mark the scan after one."""
+        names = [r[0] for r in rows]
+        in_order = names == sorted(names)
+        for path in sorted(self.folder.glob("*.npy")):
+            if path.name in seen or path.name in self._skipped:
+                continue
+            self._report(path.name, f"has no line in {POSES_FILE}; not used")
+            after = next((k for k, n in enumerate(names) if n > path.name), None) if in_order else None
+            if after is not None:
+                rows[after] = (*rows[after][:3], True)
 
     def _parse(self, line: str, where: str) -> tuple[str, float, np.ndarray] | None:
         try:
             obj = json.loads(line)
         except json.JSONDecodeError as exc:
-            self._report(where, f"not valid JSON ({exc.msg} at column {exc.colno}); line skipped")
+            named = _FILE_FIELD.search(line)
+            scan = ""
+            if named is not None:
+                self._skipped.add(named.group(1))
+                scan = f" ({named.group(1)} not used)"
+            self._report(where, f"not valid JSON ({exc.msg} at column {exc.colno}); line skipped{scan}")
             return None
         if not isinstance(obj, dict):
             self._report(where, f"expected a JSON object, got {type(obj).__name__}; line skipped")
             return None
+        if isinstance(obj.get("file"), str):
+            self._skipped.add(obj["file"])  # if this line is skipped, it is the one report of that scan
         missing = [k for k in ("file", "timestamp", "pose") if k not in obj]
         if missing:
-            self._report(where, f"missing key(s) {', '.join(missing)}; line skipped")
+            scan = f" ({obj['file']} not used)" if isinstance(obj.get("file"), str) else ""
+            self._report(where, f"missing key(s) {', '.join(missing)}; line skipped{scan}")
             return None
         name = obj["file"]
         if not isinstance(name, str) or not name.endswith(".npy") or Path(name).name != name:
@@ -259,20 +335,17 @@ class RecordedDrive:
     def load(self, index: int) -> Scan:
         """Scan `index` in the ego frame; ScanFileError naming the file when it cannot be used."""
         entry = self.entries[index]
-        try:
-            arr = np.load(entry.path, allow_pickle=False)
-        except FileNotFoundError:
-            raise ScanFileError(entry.name, "file is missing") from None
-        except (OSError, ValueError, EOFError) as exc:
-            raise ScanFileError(entry.name, f"not a readable .npy array ({exc})") from None
-        if not isinstance(arr, np.ndarray):
-            raise ScanFileError(entry.name, "not a single .npy array")
+        arr = read_npy(entry.path, entry.name)
         if arr.ndim != 2 or arr.shape[1] < 4:
             raise ScanFileError(entry.name, f"expected an (N, 4) array of x, y, z, intensity, got shape {arr.shape}")
         if not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
             raise ScanFileError(entry.name, f"expected numbers, got dtype {arr.dtype}")
+        if len(arr) == 0:
+            raise ScanFileError(entry.name, "holds no points")
         pts = np.asarray(arr[:, :4], dtype=np.float32)
         finite = np.isfinite(pts).all(axis=1)
+        if not finite.any():
+            raise ScanFileError(entry.name, f"all {len(pts)} points have NaN or inf coordinates")
         if not finite.all():
             self._report(entry.name, f"{int((~finite).sum())} points with NaN or inf dropped")
             pts = pts[finite]

@@ -22,6 +22,26 @@ def class_id(name: str) -> int:
         raise ValueError(f"unknown class {name!r}; valid classes: {', '.join(CLASS_NAMES)}") from None
 
 
+class FrameError(ValueError):
+    """One frame of a dataset cannot be read: `frame_id` names it, `path` the file at fault (if one is)."""
+
+    def __init__(self, frame_id: str, message: str, path: str | None = None) -> None:
+        where = f" ({path})" if path else ""
+        super().__init__(f"frame {frame_id}: {message}{where}")
+        self.frame_id = frame_id
+        self.path = path
+
+
+def dataset_index(index: int, length: int) -> int:
+    """A map-style dataset's index as a non-negative int (negative counts from the end), or a clear error."""
+    if not isinstance(index, (int, np.integer)) or isinstance(index, bool):
+        raise TypeError(f"dataset index must be an integer, got {type(index).__name__}")
+    i = int(index) + length if index < 0 else int(index)
+    if not 0 <= i < length:
+        raise IndexError(f"index {index} is out of range: the dataset has {length} frames")
+    return i
+
+
 @dataclass
 class Scan:
     """One LiDAR sweep: points (N, D) float32 with columns x, y, z, intensity[, extra...] in the ego frame."""

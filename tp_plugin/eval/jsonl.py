@@ -6,7 +6,8 @@ A line is ``{"frame": str, "class": one of CLASS_NAMES, "x", "y", "z", "length",
 carry ``"ignore": true``. A line holding only ``{"frame": str}`` lists a frame without boxes: the
 frame is annotated (or was run) and has none, so it reads as an empty Boxes, merged with any box
 lines of the same frame; the writer emits such a line for every frame with zero boxes. Blank lines
-are skipped. Any other problem raises JsonlError naming the file and line.
+are skipped. A box line that repeats an earlier one (the same frame and values) is refused: a box
+listed twice would count twice. Any other problem raises JsonlError naming the file and line.
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ def read_boxes_jsonl(path: str | os.PathLike[str], kind: Kind) -> dict[str, Boxe
     except OSError as exc:
         raise JsonlError(f"{path}: cannot read ({exc.strerror or exc})") from None
     rows: dict[str, list[tuple[Any, ...]]] = {}
+    first_seen: dict[tuple[str, tuple[Any, ...]], int] = {}  # (frame, box) -> its line number
     with handle:
         try:
             for number, line in enumerate(handle, start=1):
@@ -49,8 +51,13 @@ def read_boxes_jsonl(path: str | os.PathLike[str], kind: Kind) -> dict[str, Boxe
                     continue
                 frame, row = _parse_line(line, kind, f"{path}:{number}")
                 boxes = rows.setdefault(frame, [])
-                if row is not None:
-                    boxes.append(row)
+                if row is None:
+                    continue
+                earlier = first_seen.setdefault((frame, row), number)
+                if earlier != number:
+                    raise JsonlError(f"{path}:{number}: repeats line {earlier} (the same box of frame {frame!r}); "
+                                     "a box listed twice counts twice: remove the repeated lines")
+                boxes.append(row)
         except UnicodeDecodeError as exc:
             raise JsonlError(f"{path}: not UTF-8 text ({exc.reason})") from None
     return {frame: _to_boxes(r, kind) for frame, r in rows.items()}

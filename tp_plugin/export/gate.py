@@ -121,14 +121,20 @@ def export(
     opset: int = OPSET,
     checkpoint: str | os.PathLike[str] | None = None,
     weights: str | None = None,
+    init_seed: int | None = None,
 ) -> ExportResult:
     """Export `model` to `out` if its dense graph passes `target`; raise constraints.LintError if not.
 
     `preset`, `checkpoint` and `weights` (the name of the shipped pretrained weights the checkpoint
     is, see `tp weights`) are recorded in the manifest (the checkpoint must already be loaded into
-    `model`). Raises DestinationError (staging) before any work if `out` cannot be written, and
-    ExportFailure if torch.onnx cannot export a graph.
+    `model`). `init_seed` says the weights are untrained, the model's random initialisation from
+    that seed (`tp export` without --checkpoint or --weights): the manifest records
+    ``"untrained": true`` and the seed. Raises DestinationError (staging) before any work if `out`
+    cannot be written, ExportFailure if torch.onnx cannot export a graph, and KeyboardInterrupt on
+    Ctrl-C; a raise leaves nothing behind.
     """
+    if init_seed is not None and (checkpoint is not None or weights is not None):
+        raise ValueError("init_seed marks untrained weights; it cannot come with a checkpoint or weights")
     from constraints import lint
 
     name, config = model_identity(model)
@@ -149,6 +155,8 @@ def export(
             "checkpoint": None if checkpoint is None else {
                 "file": Path(checkpoint).name, "sha256": sha256_file(checkpoint)},
             "weights": weights,
+            "untrained": init_seed is not None,
+            "init_seed": init_seed,
             "opset": opset,
             "target": target,
             "allow_gpu_fallback": allow_gpu_fallback,

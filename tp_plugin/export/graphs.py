@@ -17,6 +17,9 @@ from __future__ import annotations
 import contextlib
 import io
 import logging
+import re
+import signal
+import threading
 import warnings
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
@@ -148,20 +151,80 @@ def _quiet_exporter() -> Iterator[None]:
             lg.setLevel(level)
 
 
+_ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
+
+
+def plain(text: str) -> str:
+    """`text` without terminal escape codes (torch.onnx colours its messages)."""
+    return _ANSI.sub("", text)
+
+
+def _first_line(exc: BaseException) -> str:
+    text = plain(str(exc)).strip()
+    return f"{type(exc).__name__}: {text.splitlines()[0]}" if text else type(exc).__name__
+
+
+def _caused_by_interrupt(exc: BaseException) -> bool:
+    """Whether a KeyboardInterrupt is in the exception's chain (torch.onnx wraps what it catches)."""
+    seen: set[int] = set()
+    current: BaseException | None = exc
+    while current is not None and id(current) not in seen:
+        if isinstance(current, KeyboardInterrupt):
+            return True
+        seen.add(id(current))
+        current = current.__cause__ or current.__context__
+    return False
+
+
+@contextlib.contextmanager
+def _noting_interrupts() -> Iterator[list[int]]:
+    """Record every SIGINT (Ctrl-C) while the block runs, then raise KeyboardInterrupt as usual.
+
+    torch.onnx catches exceptions inside its capture strategies and re-raises them as its own
+    errors, so an interrupt can come out as an "export failed"; the record tells them apart.
+    Only Python's default handler in the main thread is wrapped; otherwise the block runs unchanged.
+    """
+    seen: list[int] = []
+    previous = signal.getsignal(signal.SIGINT)
+    if threading.current_thread() is not threading.main_thread() or previous is not signal.default_int_handler:
+        yield seen
+        return
+
+    def handler(signum: int, frame: Any) -> None:
+        seen.append(signum)
+        signal.default_int_handler(signum, frame)  # raises KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, handler)
+    try:
+        yield seen
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def export_graph(module: nn.Module, args: tuple[torch.Tensor, ...], path: Path, input_names: tuple[str, ...],
                  output_names: tuple[str, ...], opset: int = OPSET) -> GraphSpec:
-    """Export one module to `path` (static shapes, weights embedded) and check the result."""
+    """Export one module to `path` (static shapes, weights embedded) and check the result.
+
+    ExportFailure (one line, no terminal codes) if the module fails on its example inputs or torch.onnx
+    cannot export it; KeyboardInterrupt if the user interrupted, even when torch.onnx wrapped it.
+    """
     module = module.eval()
-    with torch.no_grad():
-        outputs = module(*args)
-    outputs = outputs if isinstance(outputs, tuple) else (outputs,)
     try:
-        with _quiet_exporter():
-            torch.onnx.export(module, args, str(path), dynamo=True, opset_version=opset, external_data=False,
-                              input_names=list(input_names), output_names=list(output_names), verbose=False)
-    except Exception as exc:  # the exporter raises many types; name the graph and keep the reason
-        raise ExportFailure(f"{path.name}: torch.onnx export failed: {type(exc).__name__}: "
-                            f"{str(exc).strip().splitlines()[0] if str(exc).strip() else ''}") from exc
+        with torch.no_grad():
+            outputs = module(*args)
+    except Exception as exc:  # a plugin's module that does not run on the contract's inputs
+        raise ExportFailure(f"{path.name}: the model fails on example inputs of the export's shapes: "
+                            f"{_first_line(exc)}") from exc
+    outputs = outputs if isinstance(outputs, tuple) else (outputs,)
+    with _noting_interrupts() as interrupts:
+        try:
+            with _quiet_exporter():
+                torch.onnx.export(module, args, str(path), dynamo=True, opset_version=opset, external_data=False,
+                                  input_names=list(input_names), output_names=list(output_names), verbose=False)
+        except Exception as exc:  # the exporter raises many types; name the graph and keep the reason
+            if interrupts or _caused_by_interrupt(exc):
+                raise KeyboardInterrupt from None
+            raise ExportFailure(f"{path.name}: torch.onnx export failed: {_first_line(exc)}") from exc
     spec = GraphSpec(
         path.name,
         tuple(TensorSpec(n, tuple(a.shape), _dtype_name(a)) for n, a in zip(input_names, args, strict=True)),
@@ -197,6 +260,12 @@ def check_graph_file(path: Path, spec: GraphSpec, opset: int) -> None:
 
 def export_graphs(model: nn.Module, folder: str | Path, opset: int = OPSET, seed: int = 0) -> dict[str, GraphSpec]:
     """Write encoder.onnx and dense.onnx of `model` into `folder`; returns their I/O specs by file name."""
+    from tp_plugin.models.protocol import missing_members
+
+    missing = missing_members(model)
+    if missing:
+        raise ExportFailure(f"{type(model).__name__} cannot be exported: it lacks {', '.join(missing)} of the "
+                            "detector contract (see tp_plugin.models.protocol.Detector)")
     folder = Path(folder)
     was_training = model.training
     model.eval()

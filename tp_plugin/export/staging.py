@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 import shutil
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 from types import TracebackType
 
@@ -47,16 +48,21 @@ def check_destination(dest: Path) -> None:
 
 
 class StagedDir:
-    """A context manager yielding a staging folder for ``dest``; `publish()` makes it ``dest``."""
+    """A context manager yielding a staging folder for ``dest``; `publish()` makes it ``dest``.
 
-    def __init__(self, dest: str | os.PathLike[str]) -> None:
+    `check(dest)` raises unless ``dest`` may be (re)written; it runs on entry and again before the
+    rename (default `check_destination`: absent, empty, or an earlier export).
+    """
+
+    def __init__(self, dest: str | os.PathLike[str], check: Callable[[Path], None] = check_destination) -> None:
         self.dest = Path(dest).absolute()
         self.path: Path | None = None
         self.published = False
+        self._check = check
         self._created_parents: list[Path] = []
 
     def __enter__(self) -> Path:
-        check_destination(self.dest)
+        self._check(self.dest)
         missing = [p for p in self.dest.parents if not p.exists()]
         try:
             for parent in reversed(missing):
@@ -73,7 +79,7 @@ class StagedDir:
         """Rename the staging folder onto the destination (replacing an earlier export)."""
         if self.path is None:
             raise RuntimeError("StagedDir.publish() outside its `with` block")
-        check_destination(self.dest)
+        self._check(self.dest)
         old: Path | None = None
         if self.dest.exists():
             if any(self.dest.iterdir()):

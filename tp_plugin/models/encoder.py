@@ -21,6 +21,7 @@ from registry import ConfigModel
 from tp_plugin.data.types import BevGrid
 from tp_plugin.registries import ENCODERS
 
+from .budget import canvas_problem
 from .pillars import DynamicPillarizer, PillarPoints, scatter_max
 
 
@@ -115,6 +116,9 @@ class DynamicPillarsConfig(ConfigModel):
             raise ValueError(f"point_dims must be >= 4 (x, y, z, intensity[, time_lag]), got {self.point_dims}")
         if self.out_channels < 1:
             raise ValueError(f"out_channels must be >= 1, got {self.out_channels}")
+        problem = canvas_problem(self.grid, self.out_channels)  # tp_plugin.models.budget: one tensor's limit
+        if problem:
+            raise ValueError(problem)
         return self
 
     @property

@@ -108,6 +108,10 @@ def make_ego_map(transform6: torch.Tensor | np.ndarray, grid: BevGrid) -> torch.
     return torch.cat([values, (coords / EGO_COORD_SCALE)[None].expand(b, 2, grid.nx, grid.ny)], dim=1).contiguous()
 
 
+MAX_SHIFT_CELLS = 64
+"""The conv motion's largest reach (`max_shift_cells`) in memory-grid cells."""
+
+
 def required_shift_cells(grid: BevGrid, forward_m: float = MAX_FORWARD_M, lateral_m: float = MAX_LATERAL_M,
                          yaw_rad: float = MAX_YAW_RAD) -> int:
     """Cells a feature of `grid` moves at most per scan within the motion range (x and y, rounded up)."""
@@ -188,7 +192,7 @@ class ConvMotionConfig(ConfigModel):
     """The learned gated-shift warp and its training-only auxiliary occupancy head."""
 
     channels: int = Field(64, ge=1, description="hidden-state channels (= memory.hidden_channels)")
-    max_shift_cells: int = Field(11, ge=1, le=64, description="reach along x and y in memory-grid cells; "
+    max_shift_cells: int = Field(11, ge=1, le=MAX_SHIFT_CELLS, description="reach along x and y in memory-grid cells; "
                                  "11 covers the ZOD-like motion range on the 0.4 m memory grids of both presets")
     chunk_channels: int | None = Field(None, ge=1, description="run the shift convs on chunks of this many "
                                        "channels (keeps tall kernels under the DLA CBUF limit on wide maps); "

@@ -12,7 +12,8 @@ and ``hasattr``:
 - ``step(points, mask, transform6, state) -> (HeadOutput, new state)``: one scan of a stream;
 - ``zero_state(batch)``: the state a reset feeds to an exported dense graph (None: stateless);
 - the grids (``grid``: pillars, ``head_grid``: head maps) and the ``encoder`` / ``dense`` halves
-  that export splits into ``encoder.onnx`` and ``dense.onnx``.
+  (``nn.Module`` s) that export splits into ``encoder.onnx`` and ``dense.onnx``; export sizes the BEV
+  between them from ``encoder.out_channels`` and the pillar grid.
 
 ``state_kind`` says what a model carries between scans: ``"none"`` (PointPillars, MF PointPillars),
 ``"hidden"`` (a feature map: TimePillars with conv or interpolation motion; such models also satisfy
@@ -146,6 +147,8 @@ def missing_members(obj: Any, *, is_class: bool = False) -> list[str]:
             ok = value is not _MISSING and (name not in CALLABLE_MEMBERS or callable(value))
         if not ok:
             missing.append(name)
+    if not is_class:
+        missing += _missing_halves(obj, missing)
     if not missing and not is_class:
         kind = obj.state_kind
         if kind not in STATE_KINDS:
@@ -156,6 +159,19 @@ def missing_members(obj: Any, *, is_class: bool = False) -> list[str]:
 
 
 _MISSING = object()
+
+
+def _missing_halves(obj: Any, missing: list[str]) -> list[str]:
+    """What export needs of the two halves: modules, and the encoder's output width (an int >= 1)."""
+    out = []
+    for half in ("encoder", "dense"):
+        if half not in missing and not isinstance(getattr(obj, half), nn.Module):
+            out.append(f"{half} (an nn.Module, got {type(getattr(obj, half)).__name__})")
+    if "encoder" not in missing:
+        width = getattr(obj.encoder, "out_channels", None)
+        if not isinstance(width, int) or isinstance(width, bool) or width < 1:
+            out.append("encoder.out_channels" + ("" if width is None else f" (an int >= 1, got {width!r})"))
+    return out
 
 
 def check_detector(obj: Any, name: str = "") -> None:

@@ -7,7 +7,8 @@ before this one, in a nearby pose. The stream is broken (and the state reset) wh
 - time does not move forward, or moves by more than `max_time_gap_s`;
 - the ego pose moves by more than `max_translation_m` or turns by more than `max_rotation_rad`
   between consecutive scans (a relocalization jump, or a different drive);
-- a pose is not a finite rigid transform.
+- a pose is not a finite rigid transform, or lies further than MAX_POSE_TRANSLATION_M from the
+  world origin (no position on Earth; the relative transform would overflow).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import numpy as np
 from pydantic import Field
 
 from registry import ConfigModel
+from tp_plugin.data.drive import MAX_POSE_TRANSLATION_M
 from tp_plugin.data.types import Scan
 
 
@@ -40,10 +42,21 @@ def rigid_error(pose: np.ndarray) -> float:
     return float(max(ortho, last_row))
 
 
+def pose_problem(pose: np.ndarray) -> str | None:
+    """Why a world <- ego pose cannot be used (a short phrase), or None when it can."""
+    if rigid_error(pose) > 1e-3:
+        return "pose is not a rigid transform"
+    far = float(np.abs(pose[:3, 3]).max())
+    if far > MAX_POSE_TRANSLATION_M:
+        return f"pose translation {far:.3g} m is beyond {MAX_POSE_TRANSLATION_M:.0e} m"
+    return None
+
+
 def sequence_break(prev: Scan | None, scan: Scan, policy: BreakPolicy) -> str | None:
     """Why the state cannot be carried from prev to scan (a short phrase), or None when it can."""
-    if rigid_error(scan.pose) > 1e-3:
-        return "pose is not a rigid transform"
+    problem = pose_problem(scan.pose)
+    if problem is not None:
+        return problem
     if prev is None:
         return "start of stream"
     dt = float(scan.timestamp) - float(prev.timestamp)

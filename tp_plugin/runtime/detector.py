@@ -31,7 +31,7 @@ from tp_plugin.data.types import BevGrid, Boxes, Frame, Scan
 from tp_plugin.export.graphs import DENSE_FILE, ENCODER_FILE
 from tp_plugin.export.manifest import ManifestError, read_manifest
 
-from .breaks import BreakPolicy, rigid_error, sequence_break
+from .breaks import BreakPolicy, pose_problem, sequence_break
 
 STATE_MODES = ("none", "hidden", "window")
 
@@ -191,7 +191,7 @@ class StreamingDetector:
         t2 = time.perf_counter()
         if self.mode == "hidden":
             self._state = out["h_new"]
-        if rigid_error(scan.pose) > 1e-3:  # an unusable pose: the next scan starts afresh
+        if pose_problem(scan.pose) is not None:  # an unusable pose: the next scan starts afresh
             self.reset()
         else:
             self._prev = scan

@@ -23,7 +23,7 @@ import torch
 from tp_plugin.models.protocol import ModelInputs
 
 from .augment import AugmentConfig, augment_frame
-from .render_cache import RenderCache
+from .frames import FrameSource
 from .sampling import SampleRequest
 from .targets import HeadTargets, assign_targets
 
@@ -33,6 +33,7 @@ class TrainSample(NamedTuple):
 
     frame: Any  # tp_plugin.data.types.Frame
     seed: int
+    skipped: tuple[str, ...] = ()  # unreadable frames this sample replaced
 
 
 class TrainBatch(NamedTuple):
@@ -42,6 +43,7 @@ class TrainBatch(NamedTuple):
     targets: HeadTargets
     num_scans: int
     frame_ids: tuple[str, ...]
+    skipped: tuple[str, ...] = ()  # unreadable frames replaced in this batch
 
 
 def scans_read(model: Any, num_past: int) -> int:
@@ -52,9 +54,9 @@ def scans_read(model: Any, num_past: int) -> int:
 
 
 class TrainFrames:
-    """Map-style dataset over a RenderCache, indexed by SampleRequest (see the module docstring)."""
+    """Map-style dataset over a frame source, indexed by SampleRequest (see the module docstring)."""
 
-    def __init__(self, cache: RenderCache, model: Any, augment: AugmentConfig) -> None:
+    def __init__(self, cache: FrameSource, model: Any, augment: AugmentConfig) -> None:
         self.cache = cache
         self.model = model
         self.augment = augment
@@ -67,7 +69,7 @@ class TrainFrames:
         cached = self.cache.frame(request.index, num_scans)
         rng = np.random.default_rng(request.seed)
         frame = augment_frame(cached.frame, self.augment, rng) if self.augment.enabled else cached.frame
-        return TrainSample(frame, request.seed)
+        return TrainSample(frame, request.seed, cached.skipped)
 
 
 class Collator:
@@ -83,7 +85,8 @@ class Collator:
         # the frames hold exactly the scans the model reads (TrainFrames), so this is its own count
         inputs = self.model.prepare(frames, training=True, rng=rng, num_scans=num_scans)
         targets = assign_targets([f.boxes for f in frames], self.model.head_grid)
-        return TrainBatch(inputs, targets, num_scans, tuple(f.frame_id for f in frames))
+        return TrainBatch(inputs, targets, num_scans, tuple(f.frame_id for f in frames),
+                          tuple(fid for s in samples for fid in s.skipped))
 
 
 def inputs_to(inputs: ModelInputs, device: torch.device) -> ModelInputs:

@@ -7,19 +7,21 @@ reads the ones it uses (TimePillars streams up to `past_scans` of them before th
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from typing import Any
 
 import torch
 
+from tp_plugin.data.types import Frame
 from tp_plugin.eval.inference import predict_frames
 from tp_plugin.eval.metrics import EvalSettings, evaluate
 from tp_plugin.eval.report import result_to_json
 from tp_plugin.postprocess.pipeline import PostprocessConfig
 
-from .render_cache import RenderCache
+from .frames import FrameSource
 
 
-def evaluate_model(model: Any, cache: RenderCache, frames: int, score_floor: float, past_scans: int,
+def evaluate_model(model: Any, cache: FrameSource, frames: int, score_floor: float, past_scans: int,
                    batch_size: int, device: torch.device | str) -> dict[str, Any]:
     """tp eval's JSON contract (NDS, mAP, classes, bins, ...) of `model` on the first `frames` val frames.
 
@@ -29,7 +31,18 @@ def evaluate_model(model: Any, cache: RenderCache, frames: int, score_floor: flo
     scans = 1 + cache.dataset.settings.num_past
     post = PostprocessConfig(score_threshold=score_floor)
     was_training = model.training
-    gt, pred = predict_frames(model, (cache.frame(i, scans).frame for i in range(n)), post, batch_size, device,
+    gt, pred = predict_frames(model, _distinct_frames(cache, n, scans), post, batch_size, device,
                               past_scans=past_scans)
     model.train(was_training)
     return result_to_json(evaluate(gt, pred, EvalSettings()))
+
+
+def _distinct_frames(cache: FrameSource, n: int, scans: int) -> Iterator[Frame]:
+    """The first n frames, each once: a source that replaced an unreadable frame by a later one does not
+    score that later frame twice."""
+    seen: set[str] = set()
+    for i in range(n):
+        frame = cache.frame(i, scans).frame
+        if frame.frame_id not in seen:
+            seen.add(frame.frame_id)
+            yield frame

@@ -52,7 +52,9 @@ class CachedFrame(NamedTuple):
     """A keyframe with its newest past scans, and per box its point count in each returned scan."""
 
     frame: Frame
-    point_counts: np.ndarray  # (M, num_scans) int64: column 0 the keyframe, then newest past first
+    point_counts: np.ndarray | None  # (M, num_scans) int64: column 0 the keyframe, then newest past first;
+    # None where the source does not count (a dataset read from disk)
+    skipped: tuple[str, ...] = ()  # frames that could not be read and were replaced by this one
 
 
 @dataclass

@@ -33,6 +33,7 @@ from .batches import Collator, TrainFrames, inputs_to, scans_read, targets_to
 from .checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 from .config import TrainConfig, train_config_dict, validate_train_config
 from .evaluate import evaluate_model
+from .frames import frame_source
 from .losses import class_weights, detection_loss, init_class_bias
 from .render_cache import RenderCache
 from .sampling import TrainBatchSampler, seed_worker
@@ -151,8 +152,12 @@ class _Run:
         self.train_ds = DATASETS.build(resolved["train_data"])
         self.val_ds = DATASETS.build(resolved["val_data"])
         cache_root = Path(cfg.data.cache_dir) if cfg.data.cache_dir else default_cache_dir()
-        self.train_cache = RenderCache(self.train_ds, cache_root, cfg.data.cache_margin)
-        self.val_cache = RenderCache(self.val_ds, cache_root, cfg.data.cache_margin)
+        try:
+            self.train_cache = frame_source(self.train_ds, cache_root, cfg.data.cache_margin)
+            self.val_cache = frame_source(self.val_ds, cache_root, cfg.data.cache_margin)
+        except TypeError as exc:
+            raise TrainError(f"train_data / val_data: {exc}") from None
+        self.skipped_frames = 0  # unreadable frames replaced so far (datasets read from disk)
         self.k_range = (cfg.cycle.k_min, cfg.cycle.k_max) if self.model.state_kind == "hidden" else (0, 0)
         self.transfer_report: dict[str, Any] | None = None
         if cfg.transfer.init_from and not resume:
@@ -231,6 +236,7 @@ class _Run:
             raise TrainError(f"--resume: {exc}") from None
         self.step = int(state["step"])
         self.best = dict(state.get("best", self.best))
+        self.skipped_frames = int(state.get("skipped_frames", 0))
         if state.get("scaler"):
             self.scaler.load_state_dict(state["scaler"])
         self.sampler.load_state_dict(state["sampler"])
@@ -249,6 +255,8 @@ class _Run:
         jobs = [(self.train_cache, len(self.train_ds), scans_read(self.model, self.k_range[1]), "train"),
                 (self.val_cache, min(self.cfg.eval.frames, len(self.val_ds)), 1 + self.val_ds.settings.num_past, "val")]
         for cache, count, scans, name in jobs:
+            if not isinstance(cache, RenderCache):  # frames read from disk: nothing to render
+                continue
             bar = _bar(count, f"render cache ({name}, {scans} scan{'s' if scans > 1 else ''} a frame)", self.progress)
             cache.warm(range(count), scans, progress=lambda done, total, bar=bar: bar.update(done - bar.n),
                        workers=os.cpu_count() or 1)
@@ -273,6 +281,10 @@ class _Run:
                 t0 = time.perf_counter()
                 window["data"] += t0 - t_data
                 record = self._train_step(batch)
+                if batch.skipped:
+                    self.skipped_frames += len(batch.skipped)
+                    _log(f"step {self.step + 1}: skipped unreadable frame(s) {', '.join(batch.skipped)} "
+                         f"({self.skipped_frames} so far)", self.dist)
                 t1 = time.perf_counter()
                 window["compute"] += t1 - t0
                 window["loss"] += record["loss"]
@@ -286,7 +298,8 @@ class _Run:
                                   loss_mean=window["loss"] / window["n"],
                                   data_wait=window["data"] / busy if busy else 0.0,
                                   samples_per_s=window["samples"] / busy if busy else 0.0,
-                                  step_s=busy / window["n"], elapsed_s=time.perf_counter() - start)
+                                  step_s=busy / window["n"], elapsed_s=time.perf_counter() - start,
+                                  skipped_frames=self.skipped_frames)
                     bar.set_postfix(loss=f"{record['loss_mean']:.3f}", lr=f"{record['lr']:.2e}",
                                     sps=f"{record['samples_per_s']:.1f}")
                     self._record(record)
@@ -307,7 +320,7 @@ class _Run:
         if self.dist.is_main:
             save_weights(self.model, self.run_dir / "last.safetensors")
             self._plot()
-        return {"step": self.step, "best": self.best, "eval": last_eval}
+        return {"step": self.step, "best": self.best, "eval": last_eval, "skipped_frames": self.skipped_frames}
 
     def _out_of_time(self, start: float) -> bool:
         """Whether max_minutes has passed; under DDP rank 0's clock decides for every rank."""
@@ -383,7 +396,7 @@ class _Run:
             return
         epoch, position = self._epoch_position()
         sampler = {**self.sampler.state_dict(consumed=0), "epoch": epoch, "position": position}
-        state = {"step": self.step, "best": self.best, "sampler": sampler,
+        state = {"step": self.step, "best": self.best, "sampler": sampler, "skipped_frames": self.skipped_frames,
                  "scaler": self.scaler.state_dict() if self.scaler.is_enabled() else {}}
         save_checkpoint(self.run_dir, self.step, self.model, self.optimizer, self.scheduler, state,
                         keep_last=self.cfg.checkpoint.keep_last)

@@ -123,7 +123,7 @@ def test_bad_files_and_gaps_are_reported_by_name_and_the_run_goes_on(exported, d
         (["run", "{export}", "--data", "synthetic", "--sensor-height", "2"], "apply to --scans"),
         (["run", "{export}", "--scans", "{drive}", "--sensor-height", "-3"], "--sensor-height must be in"),
         (["run", "{export}", "--scans", "{drive}", "--extrinsic", "{badext}"], "--extrinsic"),
-        (["run", "{export}", "--data", "synthetic", "--max-time-gap", "0"], "--max-time-gap-s"),
+        (["run", "{export}", "--data", "synthetic", "--max-time-gap", "0"], "--max-time-gap: "),
         (["run", "{export}", "--data", "synthetic", "--frames", "0"], "--frames must be"),
         (["run", "{export}", "--data", "synthetic", "--out", "{tmp}"], "is a directory"),
         (["run", "{export}", "--data", "synthetic", "--out", "{nofolder}"], "does not exist"),

@@ -20,7 +20,7 @@ import numpy as np
 from registry import to_dict
 from tp_plugin.registries import DATASETS
 
-from ..types import Boxes, Frame, Scan, Sequence
+from ..types import Boxes, Frame, Scan, Sequence, dataset_index
 from .config import PRESETS, SPLIT_OFFSETS, LidarConfig, Split, SyntheticConfig
 from .lidar import SpinningLidar
 from .scene import Scene, generate_scene
@@ -69,13 +69,7 @@ class SyntheticDataset:
         return self.settings.num_frames
 
     def _index(self, index: int) -> int:
-        n = len(self)
-        if not isinstance(index, (int, np.integer)) or isinstance(index, bool):
-            raise TypeError(f"dataset index must be an integer, got {type(index).__name__}")
-        i = int(index) + n if index < 0 else int(index)
-        if not 0 <= i < n:
-            raise IndexError(f"index {index} is out of range: the dataset has {n} frames")
-        return i
+        return dataset_index(index, len(self))
 
     def scene_id(self, index: int) -> int:
         """The world-wide scene id of a dataset index: the split's offset plus the index."""

@@ -23,6 +23,7 @@ from tp_plugin.data.types import BevGrid, Frame
 from tp_plugin.registries import BACKBONES, ENCODERS, HEADS
 
 from ..backbone import PointPillarsBackbone
+from ..budget import detector_problems
 from ..encoder import PillarFeatureEncoder
 from ..head import AnchorFreeHead, HeadOutput
 from ..inputs import frame_points
@@ -178,6 +179,9 @@ class PillarDetectorConfig(ConfigModel):
                 f"the pillar grid {grid.nx} x {grid.ny} (x_range {enc.x_range}, y_range {enc.y_range}, "
                 f"cell {enc.cell_size} m) is not divisible by the backbone's total stride {s}"
             )
+        problems = detector_problems(self)  # every activation must fit one tensor (tp_plugin.models.budget)
+        if problems:
+            raise ValueError("; ".join(problems))
         return self
 
 

@@ -11,7 +11,7 @@ from tp_plugin.data.types import BevGrid
 from tp_plugin.registries import HEADS, MEMORY, MODELS, MOTION
 
 from ..backbone import output_stride
-from ..motion import required_shift_cells
+from ..motion import MAX_SHIFT_CELLS, required_shift_cells
 from ..shift_warp import dla_chunk_channels
 from .common import (
     LITE_120M_CHANNELS,
@@ -67,9 +67,16 @@ class TimePillarsConfig(PillarDetectorConfig):
                                  f"y_range {grid.y_range}, cell_size {grid.cell_size}")
         if motion_type == "conv":
             need = required_shift_cells(grid)
+            where = (f"the memory grid of {grid.nx} x {grid.ny} cells (x_range {tuple(grid.x_range)}, y_range "
+                     f"{tuple(grid.y_range)}, {grid.cell_size} m cells)")
+            if need > MAX_SHIFT_CELLS:  # no max_shift_cells can do: the grid is what is wrong
+                raise ValueError(f"{where} is too large or too fine for the conv motion: the ZOD-like motion moves "
+                                 f"a feature up to {need} cells on it, beyond the largest reach of {MAX_SHIFT_CELLS} "
+                                 "cells (motion.max_shift_cells); use larger cells, a smaller range or "
+                                 "motion.type 'interpolation'")
             if self.motion.max_shift_cells < need:
-                raise ValueError(f"motion.max_shift_cells ({self.motion.max_shift_cells}) must be >= {need} to "
-                                 f"cover the ZOD-like motion on the {grid.cell_size} m memory grid")
+                raise ValueError(f"{where} needs motion.max_shift_cells >= {need} to cover the ZOD-like motion, "
+                                 f"got {self.motion.max_shift_cells}")
             init = self.motion.init_cell_size
             if init is not None and abs(init - grid.cell_size) > 1e-9:
                 raise ValueError(f"motion.init_cell_size ({init}) must be the memory grid's cell size "

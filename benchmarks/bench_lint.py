@@ -89,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import onnx
 
-    from constraints import lint
+    from constraints import lint, render
     from constraints.graph import GraphIndex
     from constraints.loader import load_model, validate
     from constraints.node_rules import evaluate_nodes
@@ -119,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
             t5 = time.perf_counter()
             lint(path, target=args.target, allow_gpu_fallback=True)
             t6 = time.perf_counter()
-            report.to_text(), report.to_json(), report.to_sarif()
+            render(report, "text"), render(report, "json"), render(report, "sarif")
             t7 = time.perf_counter()
             steps = (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5, t7 - t6)
             for key, value in zip(phases, steps, strict=True):

@@ -42,7 +42,7 @@ def bench(name: str, preset: str, frames: int, threads: int) -> dict[str, object
         t0 = time.perf_counter()
         result = export(model, Path(tmp) / "export", preset=preset)
         export_s = time.perf_counter() - t0
-        sizes = {f: e["bytes"] for f, e in result.manifest["files"].items()}
+        sizes = {f: e.bytes for f, e in result.manifest.files.items()}
         detector = StreamingDetector(result.directory, threads=threads)
         data_preset = "fast" if preset == "tiny" else "paper"
         seq = synthetic_sequence(frames, seed=0, grid=detector.grid, preset=data_preset)

@@ -75,7 +75,8 @@ VARIANTS: tuple[Variant, ...] = (
     Variant("mf_pointpillars", "mf_pointpillars", "MF PointPillars (3 scans)", ("3", "4"), 2300, 35),
     Variant("timepillars_conv", "timepillars", "TimePillars, conv motion", ("3", "4"), MAIN_TP_STEPS, 40),
     # ablations at one shorter budget, in the order they run: Table 2 (aux task), Table 1 (GRU placement),
-    # the motion rows of Table 3b, then Table 2's no-warp starts
+    # the motion rows of Table 3b, then Table 2's no-warp starts (their time cap is 40 minutes: other work shared
+    # the 2 cores while they trained; the step budget is the same 1,200 as every ablation's)
     Variant("abl_conv", "timepillars", "TimePillars conv, aux, analytic start", ("1", "2", "3b"),
             ABLATION_STEPS, 25),
     Variant("abl_conv_noaux", "timepillars", "TimePillars conv, no aux, analytic start", ("2",),
@@ -87,9 +88,9 @@ VARIANTS: tuple[Variant, ...] = (
     Variant("abl_preprocessing", "timepillars", "TimePillars, preprocessing", ("3b",),
             ABLATION_STEPS, 25, motion="preprocessing"),
     Variant("abl_conv_nowarp", "timepillars", "TimePillars conv, aux, no-warp start", ("2",),
-            ABLATION_STEPS, 25, start="nowarp"),
+            ABLATION_STEPS, 40, start="nowarp"),
     Variant("abl_conv_nowarp_noaux", "timepillars", "TimePillars conv, no aux, no-warp start", ("2",),
-            ABLATION_STEPS, 25, aux=False, start="nowarp"),
+            ABLATION_STEPS, 40, aux=False, start="nowarp"),
 )
 BY_NAME = {v.name: v for v in VARIANTS}
 
@@ -110,8 +111,6 @@ def timepillars_model(v: Variant) -> dict[str, Any]:
         cfg = MODELS.preset_config("timepillars", "lite-120m")
     else:
         cfg = variant_config("lite-120m", v.motion, v.placement)
-    if v.motion == "preprocessing":
-        cfg["motion"]["num_scans"] = SCANS
     if v.motion == "conv":
         cfg["motion"]["aux_head"] = v.aux
         if v.start == "nowarp":

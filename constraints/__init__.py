@@ -1,8 +1,8 @@
 """DLA/TensorRT support tables and the ONNX graph linter behind `tp-lint` (torch-free).
 
-    from constraints import lint
+    from constraints import lint, render
     report = lint("dense.onnx", target="orin-dla-trt10")
-    print(report.to_text()); report.raise_for_verdict()
+    print(render(report, "text"), report.summary.dla_share); report.raise_for_verdict()
 
 Heavy imports (onnx) happen inside the functions that use them.
 """
@@ -11,8 +11,9 @@ from __future__ import annotations
 
 from constraints.catalog import RULES, Rule
 from constraints.errors import ConstraintsError, LintError, ModelInputError, TargetError
+from constraints.formats import render
 from constraints.lint import lint
-from constraints.report import Finding, Report
+from constraints.report import Finding, LintSummary, Report
 from constraints.targets import DEFAULT_TARGET, Target, list_targets, load_target
 
 __version__ = "0.1.0"
@@ -23,6 +24,7 @@ __all__ = [
     "ConstraintsError",
     "Finding",
     "LintError",
+    "LintSummary",
     "ModelInputError",
     "Report",
     "Rule",
@@ -31,4 +33,5 @@ __all__ = [
     "lint",
     "list_targets",
     "load_target",
+    "render",
 ]

@@ -3,7 +3,7 @@
 The support tables (constraints/tables/*.json) name these ids in their limits; the table loader
 refuses an id that is not listed here. Families: MOD (model validity), OPS (op placement),
 LIM (attribute and shape limits of one layer), SHP (tensor shapes), POL (mission policy),
-PRT (DLA partitioning with GPU fallback).
+PRT (the DLA/GPU partition: loadables and transitions with GPU fallback, the DLA share gate).
 """
 
 from __future__ import annotations
@@ -64,6 +64,7 @@ _RULES = (
     Rule("POL004", "sparse", "sparse tensors (sparse initializers or sparse constants)"),
     Rule("PRT001", "loadable-limit", "more DLA subgraphs (loadables) than one DLA core can hold"),
     Rule("PRT002", "transitions", "DLA <-> GPU transitions of the estimated partition"),
+    Rule("PRT003", "dla-share", "the share of compute nodes on the DLA is below --min-dla-fraction"),
 )
 
 RULES: dict[str, Rule] = {rule.id: rule for rule in _RULES}

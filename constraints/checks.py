@@ -1,4 +1,4 @@
-"""Evaluators for the `check` kinds of table limits (see targets.CHECKS for their parameters).
+"""Evaluators for the `check` kinds of table limits (see schema.CHECKS for their parameters).
 
 Each evaluator gets the graph index, the node index, the node's facts and the limit, and
 returns an Outcome: "pass", "fail" (with the limit as text, the actual value and a message) or
@@ -14,7 +14,8 @@ from typing import Any, Literal
 
 from constraints.facts import resize_scales
 from constraints.graph import GraphIndex
-from constraints.targets import CHECKS, Limit
+from constraints.schema import CHECKS
+from constraints.targets import Limit
 
 
 @dataclass(frozen=True)
@@ -251,4 +252,18 @@ _EVALUATORS: dict[str, Callable[[dict[str, Any], GraphIndex, int, dict[str, Any]
     "axis": _axis, "cbuf": _cbuf, "softmax_length": _softmax_length, "resize_scales": _resize_scales,
     "resize_modes": _resize_modes,
 }
-assert set(_EVALUATORS) == set(CHECKS), "every check kind of the table schema needs an evaluator"
+
+
+def _require_evaluators() -> None:
+    """Every check kind of the table schema has an evaluator and every evaluator a schema entry.
+
+    A real check, not an `assert`: `python -O` drops asserts, and a table limit of a kind without
+    an evaluator would then fail at lint time instead of at import.
+    """
+    missing, extra = sorted(set(CHECKS) - set(_EVALUATORS)), sorted(set(_EVALUATORS) - set(CHECKS))
+    if missing or extra:
+        raise RuntimeError(f"constraints.checks: check kinds without an evaluator: {', '.join(missing) or 'none'}; "
+                          f"evaluators without a schema entry: {', '.join(extra) or 'none'}")
+
+
+_require_evaluators()

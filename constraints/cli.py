@@ -1,7 +1,8 @@
 """`tp-lint MODEL.onnx [--target T] [--format text|json|sarif] ...`: the ship gate's CLI.
 
-Exit codes: 0 the model passes; 1 error findings (or warnings under --strict); 2 unusable input
-or a usage error, always as one line on stderr and never a traceback.
+Exit codes: 0 the model passes; 1 error findings (or warnings under --strict, or a DLA share
+below --min-dla-fraction); 2 unusable input or a usage error, always as one line on stderr and
+never a traceback.
 """
 
 from __future__ import annotations
@@ -34,7 +35,11 @@ def build_parser() -> argparse.ArgumentParser:
                         help=f"target name or table .json path (default {DEFAULT_TARGET}); see --list-targets")
     parser.add_argument("--format", "-f", choices=("text", "json", "sarif"), default="text", help="report format")
     parser.add_argument("--allow-gpu-fallback", action="store_true",
-                        help="ops that cannot run on DLA go to the GPU: warnings plus a partition report")
+                        help="ops that cannot run on DLA go to the GPU: warnings plus a partition report; the "
+                             "verdict then covers only the DLA part (a WARNING line says how much fell back)")
+    parser.add_argument("--min-dla-fraction", type=_fraction, metavar="F",
+                        help="fail (exit 1, rule PRT003) when less than this share (0-1) of the compute nodes "
+                             "runs on the DLA; DLA targets only, e.g. --allow-gpu-fallback --min-dla-fraction 0.9")
     parser.add_argument("--select", help="only these rules (ids or prefixes, comma-separated: LIM,OPS001)")
     parser.add_argument("--ignore", help="drop these rules (ids or prefixes, comma-separated)")
     parser.add_argument("--strict", action="store_true", help="warnings fail the model too (exit 1)")
@@ -43,6 +48,17 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--list-rules", action="store_true", help="print the rule catalog and exit")
     parser.add_argument("--version", action="store_true", help="print the version and exit")
     return parser
+
+
+def _fraction(text: str) -> float:
+    """argparse type of --min-dla-fraction: a number from 0 to 1."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a share from 0 to 1 (0.9 = 90% on the DLA)")
+    return value
 
 
 def _check_output(path: str) -> None:
@@ -71,14 +87,6 @@ def _write_atomic(path: str, text: str) -> None:
         raise
 
 
-def _render(report: object, fmt: str) -> str:
-    if fmt == "json":
-        return report.to_json() + "\n"  # type: ignore[attr-defined]
-    if fmt == "sarif":
-        return report.to_sarif() + "\n"  # type: ignore[attr-defined]
-    return report.to_text()  # type: ignore[attr-defined]
-
-
 def _run(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     if args.version:
@@ -103,18 +111,21 @@ def _run(argv: list[str]) -> int:
         raise _UsageError("the following argument is required: model")
     if args.output:
         _check_output(args.output)
+    from constraints.formats import fallback_warning, render, summary_line
     from constraints.lint import lint
 
     report = lint(args.model, target=args.target, allow_gpu_fallback=args.allow_gpu_fallback,
-                  select=args.select, ignore=args.ignore, strict=args.strict)
-    text = _render(report, args.format)
+                  select=args.select, ignore=args.ignore, strict=args.strict, min_dla_fraction=args.min_dla_fraction)
+    text = render(report, args.format)
     if args.output:
         try:
             _write_atomic(args.output, text)
         except OSError as exc:
             raise _UsageError(f"cannot write {args.output}: {exc.strerror or exc}") from None
-        if args.format != "text":
-            print(report.to_text().splitlines()[-1], file=sys.stderr)
+        if args.format != "text":  # the report went to the file: verdict (and fallback warning) on stderr
+            for line in (fallback_warning(report), summary_line(report)):
+                if line:
+                    print(line, file=sys.stderr)
     else:
         try:
             sys.stdout.write(text)

@@ -17,7 +17,8 @@ class ModelInputError(ConstraintsError, ValueError):
 
 
 class TargetError(ConstraintsError, ValueError):
-    """An unknown target name or a support table that does not validate (CLI exit 2)."""
+    """An unknown target, a support table that does not validate, or an option the target cannot take
+    (a rule pattern, `min_dla_fraction`) (CLI exit 2)."""
 
 
 class LintError(ConstraintsError):

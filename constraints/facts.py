@@ -1,8 +1,9 @@
 """Node facts: the values that table limits check (kernel, strides, pads, axis, ...).
 
 `node_facts(index, i)` reads a node's attributes, the shapes of its tensors and the values of
-small constants, and returns a dict keyed by the names in FACT_NAMES. A fact is None when it
-cannot be known (unknown shape, non-constant input); checks then report "unchecked".
+small constants, and returns a dict keyed by the names in FACT_NAMES: for each op exactly the
+names `facts_for(op_type)` gives, which the table loader checks every limit against. A fact is
+None when it cannot be known (unknown shape, non-constant input); checks then report "unchecked".
 """
 
 from __future__ import annotations
@@ -15,16 +16,50 @@ if TYPE_CHECKING:
 
     from constraints.graph import GraphIndex
 
-FACT_NAMES = frozenset({
-    "spatial_dims", "kernel", "strides", "pads", "dilations", "group", "out_channels", "in_channels",
-    "output_padding", "n_inputs", "n_outputs", "axis", "steps", "slices_batch", "clip_max", "size",
-    "activation_broadcast", "out_rank", "keeps_batch", "output_cast", "after_compare", "reduction",
-    "mode", "coordinate_transformation_mode", "nearest_mode", "has_sizes", "training_mode",
-})
 CONV_OPS = ("Conv", "ConvTranspose")
 POOL_OPS = ("MaxPool", "AveragePool", "LpPool")
+AXIS_OPS = ("Concat", "Softmax", "LogSoftmax", "Split", "Hardmax")
 ELEMENTWISE_OPS = ("Add", "Sub", "Mul", "Div", "Max", "Min", "Sum", "Pow", "Mean", "PRelu")
+SHUFFLE_OPS = ("Reshape", "Transpose", "Flatten", "Squeeze", "Unsqueeze")
 COMPARE_OPS = ("Equal", "Greater", "Less")
+SCATTER_OPS = ("ScatterND", "ScatterElements", "Scatter")
+RESIZE_OPS = ("Resize", "Upsample")
+
+# fact name -> the kind of its value: "int", "ints" (a list of ints), "number", "bool", "str", "axis" (N/C/H/W)
+FACT_KINDS: dict[str, str] = {
+    "n_inputs": "int", "n_outputs": "int",
+    "spatial_dims": "int", "kernel": "ints", "strides": "ints", "pads": "ints", "dilations": "ints",
+    "group": "int", "out_channels": "int", "in_channels": "int", "output_padding": "ints",
+    "axis": "axis", "steps": "ints", "slices_batch": "bool", "clip_max": "number", "size": "int",
+    "activation_broadcast": "bool", "out_rank": "int", "keeps_batch": "bool", "output_cast": "bool",
+    "after_compare": "bool", "reduction": "str", "mode": "str", "coordinate_transformation_mode": "str",
+    "nearest_mode": "str", "has_sizes": "bool", "training_mode": "int",
+}
+FACT_NAMES = frozenset(FACT_KINDS)
+COMMON_FACTS = ("n_inputs", "n_outputs")
+# op types -> the facts `node_facts` defines for them (besides COMMON_FACTS, defined for every op)
+_FAMILY_FACTS: tuple[tuple[tuple[str, ...], tuple[str, ...]], ...] = (
+    (CONV_OPS, ("spatial_dims", "kernel", "group", "strides", "dilations", "output_padding", "pads",
+                "out_channels", "in_channels")),
+    (POOL_OPS, ("spatial_dims", "kernel", "strides", "dilations", "pads")),
+    (AXIS_OPS, ("axis",)),
+    (("Slice",), ("steps", "slices_batch")),
+    (("Clip",), ("clip_max",)),
+    (("LRN",), ("size",)),
+    (ELEMENTWISE_OPS, ("activation_broadcast",)),
+    (SHUFFLE_OPS, ("out_rank", "keeps_batch")),
+    (COMPARE_OPS, ("output_cast",)),
+    (("Cast",), ("after_compare",)),
+    (SCATTER_OPS, ("reduction",)),
+    (RESIZE_OPS, ("mode", "coordinate_transformation_mode", "nearest_mode", "has_sizes")),
+    (("BatchNormalization",), ("training_mode",)),
+)
+_OP_FACTS = {op: frozenset(COMMON_FACTS + names) for ops, names in _FAMILY_FACTS for op in ops}
+
+
+def facts_for(op_type: str) -> frozenset[str]:
+    """The fact names `node_facts` defines for a node of `op_type` (what a table limit may check)."""
+    return _OP_FACTS.get(op_type, frozenset(COMMON_FACTS))
 
 
 def attributes(node: NodeProto) -> dict[str, Any]:
@@ -67,7 +102,7 @@ def node_facts(index: GraphIndex, i: int) -> dict[str, Any]:
         facts.update(_conv_facts(index, node, attrs))
     elif op in POOL_OPS:
         facts.update(_pool_facts(index, node, attrs))
-    elif op in ("Concat", "Softmax", "LogSoftmax", "Split", "Hardmax"):
+    elif op in AXIS_OPS:
         default = 0 if op == "Split" else (1 if index.opset < 13 and op != "Concat" else -1)
         facts["axis"] = axis_letter(attrs.get("axis", default), _rank_of(index, node))
     elif op == "Slice":
@@ -79,7 +114,7 @@ def node_facts(index: GraphIndex, i: int) -> dict[str, Any]:
     elif op in ELEMENTWISE_OPS:
         shapes = [index.tensor(t).shape for t in index.data_inputs(i)]
         facts["activation_broadcast"] = None if None in shapes else len(set(shapes)) > 1
-    elif op in ("Reshape", "Transpose", "Flatten", "Squeeze", "Unsqueeze"):
+    elif op in SHUFFLE_OPS:
         facts.update(_shuffle_facts(index, node, attrs))
     elif op in COMPARE_OPS:
         users = index.consumers.get(node.output[0], []) if node.output else []
@@ -87,9 +122,9 @@ def node_facts(index: GraphIndex, i: int) -> dict[str, Any]:
     elif op == "Cast":
         src = index.producer.get(node.input[0]) if node.input else None
         facts["after_compare"] = src is not None and index.nodes[src].op_type in COMPARE_OPS
-    elif op in ("ScatterND", "ScatterElements", "Scatter"):
+    elif op in SCATTER_OPS:
         facts["reduction"] = attrs.get("reduction", "none")
-    elif op in ("Resize", "Upsample"):
+    elif op in RESIZE_OPS:
         facts.update(_resize_facts(index, node, attrs))
     elif op == "BatchNormalization":
         facts["training_mode"] = attrs.get("training_mode", 0)

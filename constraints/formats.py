@@ -1,4 +1,8 @@
-"""Report formats: a JSON-ready dict / JSON text, and plain text (one row per finding + summary)."""
+"""Report formats: a JSON-ready dict / JSON text, and plain text (one row per finding + summary).
+
+Formats depend on the report (constraints/report.py), never the other way round; `render` picks
+one by name ("text", "json", "sarif").
+"""
 
 from __future__ import annotations
 
@@ -7,6 +11,8 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from constraints.report import Finding, Report
+
+FORMATS = ("text", "json", "sarif")
 
 _LABELS = {"error": "ERROR", "warning": "WARNING", "info": "INFO"}
 
@@ -20,7 +26,7 @@ def report_to_dict(report: Report) -> dict[str, Any]:
         "verdict": report.verdict,
         "strict": report.strict,
         "findings": [f.to_dict() for f in report.findings],
-        "summary": dict(report.summary),
+        "summary": report.summary.to_dict(),
     }
 
 
@@ -44,23 +50,57 @@ def finding_row(finding: Finding) -> str:
 
 
 def summary_line(report: Report) -> str:
+    """The last line of the text report: verdict, counts, placement, DLA share, partition."""
     s = report.summary
     counts = report.counts()
-    place = s.get("placement", {})
+    place = s.placement
     text = (f"{report.verdict.upper()}: {report.model} on {report.target}: {counts['error']} error(s), "
-            f"{counts['warning']} warning(s), {counts['info']} info; {s.get('nodes', 0)} nodes "
-            f"({place.get('dla', 0)} DLA, {place.get('gpu', 0)} GPU, {place.get('folded', 0)} folded)")
-    if s.get("device") == "dla":
-        text += f", {100 * s.get('dla_share', 0.0):.1f}% of compute nodes on DLA"
-    part = s.get("partition")
-    if part:
-        text += f"; partition: {part['dla_subgraphs']} DLA subgraph(s), {part['transitions']} transition(s)"
+            f"{counts['warning']} warning(s), {counts['info']} info; {s.nodes} nodes "
+            f"({place.dla} DLA, {place.gpu} GPU, {place.folded} folded)")
+    if s.device == "dla":
+        text += f", {100 * s.dla_share:.1f}% of compute nodes on DLA"
+    if s.partition is not None:
+        text += f"; partition: {s.partition.dla_subgraphs} DLA subgraph(s), {s.partition.transitions} transition(s)"
     if report.strict:
         text += " [strict]"
     return text
 
 
+def fallback_warning(report: Report) -> str:
+    """'WARNING: ...' when GPU fallback put compute nodes on the GPU (the verdict then covers only
+    the DLA part); '' otherwise. The text report prints it right above the summary line."""
+    s = report.summary
+    if not s.relies_on_gpu_fallback:
+        return ""
+    gpu, compute = s.placement.gpu, s.compute_nodes
+    if s.placement.dla == 0:
+        what = f"none of the {compute} compute node(s) runs on the DLA (0.0% on DLA)"
+    else:
+        what = f"{gpu} of {compute} compute node(s) run on the GPU ({100 * s.dla_share:.1f}% on DLA)"
+    gate = (f"the --min-dla-fraction {s.min_dla_fraction:g} gate applies" if s.min_dla_fraction is not None
+            else "gate the share with --min-dla-fraction F")
+    verdict = "the PASS" if report.passed else "the verdict"
+    return f"WARNING: GPU fallback: {what}; {verdict} covers only the DLA part; {gate}"
+
+
 def report_to_text(report: Report) -> str:
+    """One row per finding, the GPU-fallback warning (if any), then the summary line."""
     rows = [finding_row(f) for f in report.findings]
+    warning = fallback_warning(report)
+    if warning:
+        rows.append(warning)
     rows.append(summary_line(report))
     return "\n".join(rows) + "\n"
+
+
+def render(report: Report, fmt: str = "text") -> str:
+    """The report in one of FORMATS; JSON and SARIF end with a newline like the text."""
+    if fmt == "text":
+        return report_to_text(report)
+    if fmt == "json":
+        return report_to_json(report) + "\n"
+    if fmt == "sarif":
+        from constraints.sarif import report_to_sarif_json
+
+        return report_to_sarif_json(report) + "\n"
+    raise ValueError(f"unknown format {fmt!r}; known: {', '.join(FORMATS)}")

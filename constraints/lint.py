@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 from collections import Counter
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 from constraints.catalog import parse_rule_patterns, rule_matches
 from constraints.graph import GraphIndex
@@ -18,7 +18,7 @@ from constraints.graph_rules import (
 from constraints.loader import load_model, validate
 from constraints.node_rules import evaluate_nodes, module_path
 from constraints.partition import estimate_partition
-from constraints.report import SEVERITIES, Finding, Report
+from constraints.report import SEVERITIES, Finding, LintSummary, Placement, Report, counts_of, verdict_of
 from constraints.targets import DEFAULT_TARGET, Target, load_target
 
 if TYPE_CHECKING:
@@ -34,20 +34,25 @@ def lint(
     select: str | list[str] | tuple[str, ...] | None = None,
     ignore: str | list[str] | tuple[str, ...] | None = None,
     strict: bool = False,
+    min_dla_fraction: float | None = None,
 ) -> Report:
     """Lint an ONNX model (path or ModelProto) against a target's support table.
 
-    Raises ModelInputError for unusable input and TargetError for an unknown target; every
-    problem of a usable model is a Finding of the returned Report. `select`/`ignore` take
-    rule ids or prefixes ("LIM", "OPS001"); `strict` makes warnings fail the verdict.
+    Raises ModelInputError for unusable input and TargetError for an unknown target or a bad
+    option; every problem of a usable model is a Finding of the returned Report. `select`/`ignore`
+    take rule ids or prefixes ("LIM", "OPS001"); `strict` makes warnings fail the verdict;
+    `min_dla_fraction` (0-1, DLA targets) fails a model whose share of compute nodes on the DLA
+    is lower (PRT003), which matters with `allow_gpu_fallback`.
     """
+    from constraints.errors import TargetError
+
     table = load_target(target)
     try:
         selected, ignored = parse_rule_patterns(select), parse_rule_patterns(ignore)
     except ValueError as exc:
-        from constraints.errors import TargetError
-
         raise TargetError(str(exc)) from None
+    if min_dla_fraction is not None:
+        check_min_dla_fraction(min_dla_fraction, table)
     loaded = load_model(model)
     fallback = allow_gpu_fallback and table.is_dla
     inferred, validity = validate(loaded)
@@ -68,10 +73,14 @@ def lint(
                 hint="keep attention outside the DLA graph", sources=cited))
     findings += attention_findings(index, table, fallback)
     findings += sparse_findings(index, loaded.model, table, fallback)
-    summary = _summary(loaded, index, table, verdicts.placement, validity, fallback)
+    places = Counter(verdicts.placement)
+    compute = places.get("dla", 0) + places.get("gpu", 0)
+    partition = None
+    if min_dla_fraction is not None and compute and places.get("dla", 0) < min_dla_fraction * compute:
+        findings.append(_low_dla_share(places.get("dla", 0), compute, min_dla_fraction))
     if fallback:
         part = estimate_partition(index, verdicts.placement)
-        summary["partition"] = part.to_dict(index)
+        partition = part.summary(index)
         limit = table.limit_value("max_loadables")
         if limit and len(part.subgraphs) > limit:
             findings.append(Finding(
@@ -90,31 +99,40 @@ def lint(
     if ignored:
         findings = [f for f in findings if not rule_matches(f.rule, ignored)]
     findings.sort(key=lambda f: (_SEVERITY_ORDER[f.severity], f.node_index if f.node_index is not None else -1, f.rule))
-    report = Report(model=loaded.name, target=table.name, findings=tuple(findings), summary=summary,
-                    strict=strict, table_version=table.table_version)
-    report.summary.update(report.counts())
-    report.summary["verdict"] = report.verdict
-    return report
-
-
-def _summary(loaded: Any, index: GraphIndex, table: Target, placement: list[str], validity: list[Finding],
-             fallback: bool) -> dict[str, Any]:
-    places = Counter(placement)
-    compute = places.get("dla", 0) + places.get("gpu", 0)
+    counts = counts_of(findings)
     model = loaded.model
     ops = Counter((("" if n.domain in ("", "ai.onnx") else n.domain + ".") + n.op_type) for n in index.nodes)
-    return {
-        "nodes": len(index.nodes),
-        "opset": index.opset,
-        "ir_version": int(model.ir_version),
-        "producer": f"{model.producer_name} {model.producer_version}".strip(),
-        "target_title": table.title,
-        "device": table.device,
-        "allow_gpu_fallback": fallback,
-        "checker": "failed" if any(f.rule == "MOD001" for f in validity) else "ok",
-        "shape_inference": "failed" if any(f.rule == "MOD002" for f in validity) else "ok",
-        "placement": {k: places.get(k, 0) for k in ("dla", "gpu", "folded", "passthrough")},
-        "dla_share": round(places.get("dla", 0) / compute, 4) if table.is_dla and compute else 0.0,
-        "external_data_bytes": loaded.external_bytes,
-        "op_types": dict(sorted(ops.items())),
-    }
+    summary = LintSummary(  # the counts and verdict agree with the findings: Report checks it
+        nodes=len(index.nodes), opset=index.opset, ir_version=int(model.ir_version),
+        producer=f"{model.producer_name} {model.producer_version}".strip(), target_title=table.title,
+        device=table.device, allow_gpu_fallback=fallback,
+        checker="failed" if any(f.rule == "MOD001" for f in validity) else "ok",
+        shape_inference="failed" if any(f.rule == "MOD002" for f in validity) else "ok",
+        placement=Placement(**{k: places.get(k, 0) for k in ("dla", "gpu", "folded", "passthrough")}),
+        dla_share=round(places.get("dla", 0) / compute, 4) if table.is_dla and compute else 0.0,
+        relies_on_gpu_fallback=fallback and places.get("gpu", 0) > 0, min_dla_fraction=min_dla_fraction,
+        external_data_bytes=int(loaded.external_bytes), op_types=dict(sorted(ops.items())), partition=partition,
+        verdict=verdict_of(counts, strict), **counts,
+    )
+    return Report(model=loaded.name, target=table.name, findings=tuple(findings), summary=summary,
+                  strict=strict, table_version=table.table_version)
+
+
+def _low_dla_share(dla: int, compute: int, minimum: float) -> Finding:
+    """PRT003: the share of compute nodes on the DLA is below the `min_dla_fraction` gate."""
+    share = dla / compute
+    return Finding(
+        "PRT003", "error", f"{100 * share:.1f}% of compute nodes on DLA ({dla} of {compute}), below "
+        f"--min-dla-fraction {minimum:g}", limit=f"DLA share >= {100 * minimum:.1f}%", actual=f"{100 * share:.1f}%",
+        hint="make the ops that fall back to the GPU DLA-capable (their OPS/LIM findings say how), "
+             "or lower --min-dla-fraction")
+
+
+def check_min_dla_fraction(value: float, table: Target) -> None:
+    """Raise TargetError unless `value` is a share in [0, 1] and `table` is a DLA target."""
+    from constraints.errors import TargetError
+
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= 1.0:
+        raise TargetError(f"--min-dla-fraction must be a number from 0 to 1, not {value!r}")
+    if not table.is_dla:
+        raise TargetError(f"--min-dla-fraction needs a DLA target; {table.name} runs on the {table.device.upper()}")

@@ -11,9 +11,9 @@ split; TensorRT may merge differently, so the count is an estimate.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
 
 from constraints.graph import GraphIndex
+from constraints.report import PartitionSummary, Subgraph
 
 
 @dataclass
@@ -28,18 +28,14 @@ class Partition:
         total = self.dla_nodes + self.gpu_nodes
         return self.dla_nodes / total if total else 0.0
 
-    def to_dict(self, index: GraphIndex) -> dict[str, Any]:
-        return {
-            "dla_subgraphs": len(self.subgraphs),
-            "transitions": self.transitions,
-            "dla_nodes": self.dla_nodes,
-            "gpu_nodes": self.gpu_nodes,
-            "dla_share": round(self.dla_share, 4),
-            "subgraphs": [
-                {"nodes": len(members), "first": index.names[members[0]], "last": index.names[members[-1]]}
-                for members in self.subgraphs
-            ],
-        }
+    def summary(self, index: GraphIndex) -> PartitionSummary:
+        """The typed record of this partition for the lint summary."""
+        return PartitionSummary(
+            dla_subgraphs=len(self.subgraphs), transitions=self.transitions, dla_nodes=self.dla_nodes,
+            gpu_nodes=self.gpu_nodes, dla_share=round(self.dla_share, 4),
+            subgraphs=tuple(Subgraph(nodes=len(members), first=index.names[members[0]],
+                                     last=index.names[members[-1]]) for members in self.subgraphs),
+        )
 
 
 def _batch(index: GraphIndex, i: int) -> int | None:

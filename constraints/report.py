@@ -1,9 +1,16 @@
-"""Findings and the lint report (the result of `constraints.lint`)."""
+"""Findings, the typed lint summary and the lint report (the result of `constraints.lint`): data only.
+
+The output formats (constraints/formats.py, constraints/sarif.py) and the export gate read these
+types; nothing here imports a format. `LintSummary` is a frozen pydantic model (extra keys
+forbidden, strict types): its fields are the summary's whole API, and `to_dict()` its JSON form.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict
 
 from constraints.errors import LintError
 
@@ -49,26 +56,117 @@ class Finding:
         }
 
 
+class _Frozen(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid", strict=True)
+
+
+class Placement(_Frozen):
+    """How many nodes went where: DLA, GPU, folded at build time, passthrough (no compute)."""
+
+    dla: int = 0
+    gpu: int = 0
+    folded: int = 0
+    passthrough: int = 0
+
+
+class Subgraph(_Frozen):
+    """One estimated DLA subgraph (loadable): its node count and first and last node."""
+
+    nodes: int
+    first: str
+    last: str
+
+
+class PartitionSummary(_Frozen):
+    """The estimated DLA/GPU split under GPU fallback (see constraints/partition.py)."""
+
+    dla_subgraphs: int
+    transitions: int
+    dla_nodes: int
+    gpu_nodes: int
+    dla_share: float
+    subgraphs: tuple[Subgraph, ...] = ()
+
+
+class LintSummary(_Frozen):
+    """What one lint run measured, and its counts and verdict (equal to the report's own).
+
+    `dla_share` is the share of compute nodes (DLA + GPU) placed on the DLA (0.0 on a GPU
+    target). `relies_on_gpu_fallback` is true when GPU fallback placed compute nodes on the GPU:
+    the verdict then says nothing about those nodes. `partition` is set only with GPU fallback,
+    `min_dla_fraction` only when the run gated the DLA share (rule PRT003).
+    """
+
+    nodes: int
+    opset: int
+    ir_version: int
+    producer: str
+    target_title: str
+    device: Literal["dla", "gpu"]
+    allow_gpu_fallback: bool
+    checker: Literal["ok", "failed"]
+    shape_inference: Literal["ok", "failed"]
+    placement: Placement
+    dla_share: float
+    relies_on_gpu_fallback: bool
+    min_dla_fraction: float | None = None
+    external_data_bytes: int
+    op_types: dict[str, int]
+    partition: PartitionSummary | None = None
+    error: int
+    warning: int
+    info: int
+    verdict: Literal["pass", "fail"]
+
+    @property
+    def compute_nodes(self) -> int:
+        """Nodes that run on a device (DLA or GPU): what `dla_share` is a share of."""
+        return self.placement.dla + self.placement.gpu
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON form (every field, `None` as null)."""
+        return self.model_dump(mode="json")
+
+
+def counts_of(findings: tuple[Finding, ...] | list[Finding]) -> dict[str, int]:
+    """Number of findings per severity."""
+    out = {s: 0 for s in SEVERITIES}
+    for finding in findings:
+        out[finding.severity] += 1
+    return out
+
+
+def verdict_of(counts: dict[str, int], strict: bool) -> Literal["pass", "fail"]:
+    """ "fail" when there is an error, or a warning under `strict`."""
+    return "fail" if counts["error"] > 0 or (strict and counts["warning"] > 0) else "pass"
+
+
 @dataclass(frozen=True)
 class Report:
-    """All findings for one model and one target, the verdict and a summary.
+    """All findings for one model and one target, the verdict and a typed summary.
 
-    `verdict` is "fail" when there is an error finding, or a warning under `strict`.
+    `verdict` is "fail" when there is an error finding, or a warning under `strict`; the
+    summary's counts and verdict must agree with the findings (checked on construction).
+    Render it with constraints.formats (`report_to_text`, `report_to_json`) or constraints.sarif.
     """
 
     model: str
     target: str
     findings: tuple[Finding, ...]
-    summary: dict[str, Any] = field(default_factory=dict)
+    summary: LintSummary
     strict: bool = False
     table_version: str = ""
 
+    def __post_init__(self) -> None:
+        counts = self.counts()
+        stated = {s: getattr(self.summary, s) for s in SEVERITIES}
+        if stated != counts or self.summary.verdict != self.verdict:
+            raise ValueError(f"report summary says {stated}, {self.summary.verdict}; the findings give {counts}, "
+                             f"{self.verdict}")
+
     def counts(self) -> dict[str, int]:
         """Number of findings per severity."""
-        out = {s: 0 for s in SEVERITIES}
-        for finding in self.findings:
-            out[finding.severity] += 1
-        return out
+        return counts_of(self.findings)
 
     @property
     def errors(self) -> tuple[Finding, ...]:
@@ -80,9 +178,7 @@ class Report:
 
     @property
     def verdict(self) -> Literal["pass", "fail"]:
-        counts = self.counts()
-        failing = counts["error"] > 0 or (self.strict and counts["warning"] > 0)
-        return "fail" if failing else "pass"
+        return verdict_of(self.counts(), self.strict)
 
     @property
     def passed(self) -> bool:
@@ -97,32 +193,10 @@ class Report:
 
         `strict` overrides the report's own setting (warnings then fail too).
         """
-        use_strict = self.strict if strict is None else strict
-        counts = self.counts()
-        if counts["error"] or (use_strict and counts["warning"]):
+        if verdict_of(self.counts(), self.strict if strict is None else strict) == "fail":
             raise LintError(self)
         return self
 
     def by_rule(self, rule: str) -> tuple[Finding, ...]:
         """Findings whose rule id starts with `rule`."""
         return tuple(f for f in self.findings if f.rule.startswith(rule))
-
-    def to_dict(self) -> dict[str, Any]:
-        from constraints.formats import report_to_dict
-
-        return report_to_dict(self)
-
-    def to_json(self, indent: int | None = 2) -> str:
-        from constraints.formats import report_to_json
-
-        return report_to_json(self, indent=indent)
-
-    def to_text(self) -> str:
-        from constraints.formats import report_to_text
-
-        return report_to_text(self)
-
-    def to_sarif(self, indent: int | None = 2) -> str:
-        from constraints.sarif import report_to_sarif_json
-
-        return report_to_sarif_json(self, indent=indent)

@@ -9,6 +9,7 @@ import pathlib
 from typing import TYPE_CHECKING, Any
 
 from constraints.catalog import RULES
+from constraints.formats import fallback_warning
 
 if TYPE_CHECKING:
     from constraints.report import Report
@@ -65,13 +66,18 @@ def report_to_sarif(report: Report) -> dict[str, Any]:
             },
         }
         results.append(result)
+    invocation: dict[str, Any] = {"executionSuccessful": True}
+    warning = fallback_warning(report)
+    if warning:  # GPU fallback put compute nodes on the GPU: say so where a SARIF viewer shows run notes
+        invocation["toolExecutionNotifications"] = [{"level": "warning", "message": {"text": warning}}]
     run: dict[str, Any] = {
         "tool": {"driver": {"name": "tp-lint", "version": __version__, "rules": rules}},
         "artifacts": [{"location": dict(artifact)}],
         "results": results,
-        "invocations": [{"executionSuccessful": True}],
+        "invocations": [invocation],
         "properties": {"target": report.target, "table_version": report.table_version,
-                       "verdict": report.verdict, "summary": report.summary},
+                       "verdict": report.verdict, "relies_on_gpu_fallback": report.summary.relies_on_gpu_fallback,
+                       "summary": report.summary.to_dict()},
     }
     if artifact.get("uriBaseId"):
         run["originalUriBaseIds"] = {"SRCROOT": {"uri": pathlib.Path.cwd().as_uri() + "/"}}

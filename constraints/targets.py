@@ -1,8 +1,10 @@
 """Support tables: load, validate and look up one target (a JSON file in constraints/tables/).
 
 A table is data: which ONNX ops the target's TensorRT parser imports, which of them run on the
-target device, and the attribute/shape limits of each, every one with citation tags. Tags are
-those of shared/reference/dla_support.md (D1, H@10.7, SW, ...), defined in the table's `sources`.
+target device, and the attribute/shape limits of each, every one with citation tags (D1, H@10.7,
+SW, ...) defined in the table's `sources`: NVIDIA's DLA developer guide, the TensorRT headers,
+the DLA-SW op matrix, the onnx-tensorrt operator matrix, with title and URL. Loading validates
+everything a table names (constraints/schema.py): a typo is a load error, never a weaker gate.
 """
 
 from __future__ import annotations
@@ -14,40 +16,27 @@ from functools import lru_cache
 from importlib import resources
 from typing import Any, Literal
 
-from constraints.catalog import RULES
 from constraints.errors import TargetError
+from constraints.schema import CHECKS, META_KEYS, known_op, limit_problems
+from registry.errors import suggest
 
 Status = Literal["native", "unverified", "gpu", "unsupported", "folded", "passthrough"]
 STATUSES: tuple[str, ...] = ("native", "unverified", "gpu", "unsupported", "folded", "passthrough")
 DEVICES = ("dla", "gpu")
 FAMILIES = ("attention", "recurrent", "scatter", "sparse", "control-flow")
-AXES = ("N", "C", "H", "W")
+__all__ = ["CHECKS", "DEFAULT_TARGET", "Limit", "OpSupport", "Target", "list_targets", "load_target", "parse_table"]
 
-# check name -> required parameter names (the evaluators live in constraints/checks.py)
-CHECKS: dict[str, tuple[str, ...]] = {
-    "range": ("fact",),
-    "equal": ("fact", "value"),
-    "one_of": ("fact", "values"),
-    "less_than": ("fact", "other"),
-    "deconv_window": ("fact", "max", "long"),
-    "not_square": ("fact", "min", "max"),
-    "constant": ("inputs",),
-    "rank": ("value",),
-    "axis": ("fact", "allowed"),
-    "cbuf": ("banks", "bytes"),
-    "softmax_length": ("approx_max", "exact_max"),
-    "resize_scales": ("nearest_max", "linear_max"),
-    "resize_modes": ("allowed",),
-}
-_LIMIT_KEYS = {"rule", "check", "sources", "hint", "severity", "scope", "note", "min", "max"} | {
-    p for params in CHECKS.values() for p in params
-}
 _OP_KEYS = {"layer", "status", "family", "reason", "hint", "sources", "limits", "note"}
 _TOP_KEYS = {
     "schema", "target", "table_version", "title", "device", "trt_versions", "notes", "sources",
     "opset", "limits", "parser", "default", "ops",
 }
-_TARGET_LIMITS = ("static_shapes", "max_batch", "max_dim", "dtypes", "max_loadables")
+# target-wide limit -> the key of its value ("" for none) and what the value must be
+_TARGET_LIMITS: dict[str, tuple[str, str]] = {
+    "static_shapes": ("", ""), "max_batch": ("value", "positive"), "max_dim": ("value", "positive"),
+    "dtypes": ("values", "dtypes"), "max_loadables": ("value", "positive"),
+}
+DTYPES = ("FLOAT", "FLOAT16", "BFLOAT16", "INT8", "UINT8", "INT16", "INT32", "INT64", "BOOL", "DOUBLE")
 
 TABLE_PACKAGE = "constraints.tables"
 DEFAULT_TARGET = "orin-dla-trt10"
@@ -175,7 +164,7 @@ def parse_table(data: Any, path: str = "<table>") -> Target:
         sources = {}
     device = data.get("device")
     if device not in DEVICES:
-        problems.append(f"device: must be one of {DEVICES}")
+        problems.append(f"device: {device!r} must be one of {', '.join(DEVICES)}{suggest(str(device), DEVICES)}")
 
     def tags(value: Any, where: str, required: bool = True) -> tuple[str, ...]:
         if value is None and not required:
@@ -185,30 +174,35 @@ def parse_table(data: Any, path: str = "<table>") -> Target:
             return ()
         for tag in value:
             if tag not in sources:
-                problems.append(f"{where}.sources: unknown citation tag {tag!r}")
+                problems.append(f"{where}.sources: unknown citation tag {tag!r}{suggest(str(tag), sources)}")
         return tuple(value)
 
-    opset = data.get("opset") or {}
+    opset = _object(data.get("opset"), "opset", problems)
+    _unknown_keys(opset, {"min", "max", "sources", "note"}, "opset", problems)
     opset_min, opset_max = opset.get("min"), opset.get("max")
     if not (isinstance(opset_min, int) and isinstance(opset_max, int) and 1 <= opset_min <= opset_max):
         problems.append("opset: needs integer min <= max")
         opset_min, opset_max = 1, 0
     opset_sources = tags(opset.get("sources"), "opset")
-    limits = data.get("limits") or {}
-    for key in limits:
-        if key not in _TARGET_LIMITS:
-            problems.append(f"limits.{key}: unknown limit (known: {', '.join(_TARGET_LIMITS)})")
-        else:
-            tags(limits[key].get("sources"), f"limits.{key}")
-    parser = data.get("parser") or {}
+    limits = _object(data.get("limits"), "limits", problems)
+    for key, entry in limits.items():
+        _target_limit(key, entry, tags, problems)
+    parser = _object(data.get("parser"), "parser", problems)
+    _unknown_keys(parser, {"ops", "sources", "note"}, "parser", problems)
     parser_ops = parser.get("ops")
     if not isinstance(parser_ops, list) or not all(isinstance(o, str) for o in parser_ops):
         problems.append("parser.ops: must be a list of op type names")
         parser_ops = []
+    for op in parser_ops:
+        if known_op(op):
+            problems.append(f"parser.ops: {known_op(op)}")
     parser_sources = tags(parser.get("sources"), "parser")
-    default = _parse_op("<default>", data.get("default") or {}, tags, problems)
-    ops = {name: _parse_op(name, entry, tags, problems) for name, entry in (data.get("ops") or {}).items()}
+    default = _parse_op("", _object(data.get("default"), "default", problems), "default", tags, problems)
+    ops = {name: _parse_op(name, entry, f"ops.{name}", tags, problems)
+           for name, entry in _object(data.get("ops"), "ops", problems).items()}
     for name, entry in ops.items():
+        if known_op(name):
+            problems.append(f"ops.{name}: {known_op(name)}")
         if entry.status != "unsupported" and name not in parser_ops:
             problems.append(f"ops.{name}: status {entry.status!r} but the op is not in parser.ops")
     if problems:
@@ -222,24 +216,74 @@ def parse_table(data: Any, path: str = "<table>") -> Target:
     )
 
 
-def _parse_op(name: str, entry: Any, tags: Any, problems: list[str]) -> OpSupport:
-    where = f"ops.{name}"
+def _object(value: Any, where: str, problems: list[str]) -> dict[str, Any]:
+    """`value` when it is a JSON object (or absent: {}); otherwise a problem and {}."""
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        problems.append(f"{where}: must be an object")
+        return {}
+    return value
+
+
+def _target_limit(key: str, entry: Any, tags: Any, problems: list[str]) -> None:
+    where = f"limits.{key}"
+    if key not in _TARGET_LIMITS:
+        problems.append(f"{where}: unknown limit{suggest(key, _TARGET_LIMITS)} (known: {', '.join(_TARGET_LIMITS)})")
+        return
+    if not isinstance(entry, dict):
+        problems.append(f"{where}: must be an object")
+        return
+    value_key, kind = _TARGET_LIMITS[key]
+    _unknown_keys(entry, {"sources", "note"} | ({value_key} if value_key else set()), where, problems)
+    tags(entry.get("sources"), where)
+    if not value_key:
+        return
+    value = entry.get(value_key)
+    if kind == "positive" and not (isinstance(value, int) and not isinstance(value, bool) and value > 0):
+        problems.append(f"{where}.{value_key}: must be a positive integer, not {value!r}")
+    if kind == "dtypes":
+        if not isinstance(value, list) or not value:
+            problems.append(f"{where}.{value_key}: must be a non-empty list of type names")
+        else:
+            for name in value:
+                if name not in DTYPES:
+                    problems.append(f"{where}.{value_key}: unknown type {name!r}{suggest(str(name), DTYPES)}")
+
+
+def _parse_op(name: str, entry: Any, where: str, tags: Any, problems: list[str]) -> OpSupport:
+    """One op entry (`name` '' for the table's default entry, which applies to unlisted ops)."""
     if not isinstance(entry, dict):
         problems.append(f"{where}: must be an object")
         return OpSupport(name, "", "unsupported", ())
     _unknown_keys(entry, _OP_KEYS, where, problems)
     status = entry.get("status")
     if status not in STATUSES:
-        problems.append(f"{where}.status: must be one of {STATUSES}")
+        problems.append(f"{where}.status: {status!r} must be one of {', '.join(STATUSES)}"
+                        f"{suggest(str(status), STATUSES)}")
         status = "unsupported"
     family = entry.get("family", "")
     if family and family not in FAMILIES:
-        problems.append(f"{where}.family: must be one of {FAMILIES}")
+        problems.append(f"{where}.family: {family!r} must be one of {', '.join(FAMILIES)}"
+                        f"{suggest(str(family), FAMILIES)}")
     if status not in ("native", "folded") and not entry.get("reason"):
         problems.append(f"{where}.reason: an op that is not native needs a reason")
+    raw_limits = entry.get("limits") or []
+    if not isinstance(raw_limits, list):
+        problems.append(f"{where}.limits: must be a list")
+        raw_limits = []
+    if raw_limits and not name:
+        problems.append(f"{where}.limits: the default entry cannot carry limits (they would never be checked)")
+        raw_limits = []
     limits = []
-    for i, raw in enumerate(entry.get("limits") or []):
-        limits.append(_parse_limit(raw, f"{where}.limits[{i}]", tags, problems))
+    for i, raw in enumerate(raw_limits):
+        limit = _parse_limit(raw, name, f"{where}.limits[{i}]", tags, problems)
+        if limit is None:
+            continue
+        if status in ("unsupported", "folded", "passthrough") or (status == "gpu" and not limit.parser):
+            problems.append(f"{where}.limits[{i}] ({limit.rule}): never checked, a {status!r} op runs "
+                            + ("only parser-scope limits" if status == "gpu" else "no limits"))
+        limits.append(limit)
     return OpSupport(
         op_type=name, layer=str(entry.get("layer", "")), status=status,
         sources=tags(entry.get("sources"), where), family=family, reason=str(entry.get("reason", "")),
@@ -247,40 +291,22 @@ def _parse_op(name: str, entry: Any, tags: Any, problems: list[str]) -> OpSuppor
     )
 
 
-def _parse_limit(raw: Any, where: str, tags: Any, problems: list[str]) -> Limit:
+def _parse_limit(raw: Any, op: str, where: str, tags: Any, problems: list[str]) -> Limit | None:
     if not isinstance(raw, dict):
         problems.append(f"{where}: must be an object")
-        return Limit("LIM114", "equal", {}, ())
-    _unknown_keys(raw, _LIMIT_KEYS, where, problems)
+        return None
     rule, check = raw.get("rule"), raw.get("check")
-    if rule not in RULES:
-        problems.append(f"{where}.rule: unknown rule id {rule!r}")
-    if check not in CHECKS:
-        problems.append(f"{where}.check: unknown check {check!r} (known: {', '.join(CHECKS)})")
-    else:
-        for param in CHECKS[check]:
-            if param not in raw:
-                problems.append(f"{where}: check {check!r} needs {param!r}")
-        if check == "range" and "min" not in raw and "max" not in raw:
-            problems.append(f"{where}: check 'range' needs 'min' or 'max'")
-        if check == "axis" and not set(raw.get("allowed", ())) <= set(AXES):
-            problems.append(f"{where}.allowed: axes must be among {AXES}")
-    severity = raw.get("severity", "error")
-    if severity not in ("error", "warning"):
-        problems.append(f"{where}.severity: must be 'error' or 'warning'")
-    scope = raw.get("scope", "device")
-    if scope not in ("device", "parser"):
-        problems.append(f"{where}.scope: must be 'device' or 'parser'")
-    meta = ("rule", "check", "sources", "hint", "severity", "scope", "note")
-    params = {k: v for k, v in raw.items() if k not in meta}
+    label = f"{where} ({rule})" if isinstance(rule, str) else where
+    problems.extend(limit_problems(raw, op, label))
+    params = {k: v for k, v in raw.items() if k not in META_KEYS}
     return Limit(
-        rule=str(rule), check=str(check), params=params, sources=tags(raw.get("sources"), where),
-        hint=str(raw.get("hint", "")), soft=severity == "warning", note=str(raw.get("note", "")),
-        parser=scope == "parser",
+        rule=str(rule), check=str(check), params=params, sources=tags(raw.get("sources"), label),
+        hint=str(raw.get("hint", "")), soft=raw.get("severity") == "warning", note=str(raw.get("note", "")),
+        parser=raw.get("scope") == "parser",
     )
 
 
 def _unknown_keys(obj: dict[str, Any], allowed: set[str], where: str, problems: list[str]) -> None:
     for key in obj:
         if key not in allowed:
-            problems.append(f"{where + '.' if where else ''}{key}: unknown key")
+            problems.append(f"{where + '.' if where else ''}{key}: unknown key{suggest(str(key), allowed)}")

@@ -5,9 +5,10 @@ from __future__ import annotations
 import contextlib
 import copy
 import fnmatch
+import importlib
 import inspect
 import typing
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -62,9 +63,13 @@ class Entry:
 
 
 class Registry:
-    """Named entries of one kind (models, backbones, ...). Nothing is imported from config strings."""
+    """Named entries of one kind (models, backbones, ...). Nothing is imported from config strings.
 
-    def __init__(self, kind: str, entry_point_group: str | None = None, *,
+    `builtins` names the modules whose import registers the built-in entries; the registry imports
+    them itself, once, on its first lookup or listing (`load_builtins`), so no caller has to.
+    """
+
+    def __init__(self, kind: str, entry_point_group: str | None = None, *, builtins: Sequence[str] = (),
                  check_entry: Callable[[Entry], None] | None = None,
                  check_built: Callable[[Any, str], None] | None = None) -> None:
         """`check_entry(entry)` runs when an entry is added or a plugin is loaded, `check_built(obj, name)` on
@@ -74,6 +79,44 @@ class Registry:
         self._plugins = PluginIndex(entry_point_group) if entry_point_group else None
         self._check_entry = check_entry
         self._check_built = check_built
+        self._builtins = tuple(builtins)
+        self._builtins_state = "pending" if self._builtins else "loaded"  # pending -> loading -> loaded
+
+    def load_builtins(self) -> None:
+        """Import the `builtins` modules once (idempotent; a lookup made while they import does not recurse).
+
+        A module that fails to import is a RegistryError naming it, and the next lookup tries again.
+        """
+        if self._builtins_state != "pending":
+            return
+        self._builtins_state = "loading"
+        for module in self._builtins:
+            try:
+                importlib.import_module(module)
+            except RegistryError:  # e.g. a clash raised while registering: already in the project's words
+                self._builtins_state = "pending"
+                raise
+            except Exception as exc:
+                self._builtins_state = "pending"
+                raise RegistryError(f"the built-in {self.kind} entries cannot be loaded: importing "
+                                    f"{module!r} failed: {type(exc).__name__}: {exc}") from exc
+            except BaseException:  # KeyboardInterrupt: unchanged, and the next lookup tries again
+                self._builtins_state = "pending"
+                raise
+        self._builtins_state = "loaded"
+
+    def set_checks(self, check_entry: Callable[[Entry], None] | None = None,
+                   check_built: Callable[[Any, str], None] | None = None) -> None:
+        """Install the contract checks (see __init__) from the module that defines the contract.
+
+        The entry check also runs on the entries already added, so none escapes it.
+        """
+        if check_entry is not None:
+            self._check_entry = check_entry
+            for entry in list(self._entries.values()):
+                self._run_entry_check(entry)
+        if check_built is not None:
+            self._check_built = check_built
 
     # -- registration -------------------------------------------------------------------------
     def register(
@@ -120,6 +163,7 @@ class Registry:
     # -- lookup -------------------------------------------------------------------------------
     def list(self, pattern: str | None = None) -> list[str]:
         """Sorted names (built-ins and plugins, plugins not imported), filtered by an fnmatch pattern."""
+        self.load_builtins()
         names = set(self._entries)
         if self._plugins is not None:
             names |= set(self._plugins.names())
@@ -128,6 +172,7 @@ class Registry:
 
     def is_builtin(self, name: str) -> bool:
         """Whether `name` is registered in-process (a built-in), not offered by an entry-point plugin."""
+        self.load_builtins()
         return name in self._entries
 
     def __contains__(self, name: object) -> bool:
@@ -139,6 +184,7 @@ class Registry:
         A built-in always wins: a plugin that offers a built-in's name is refused (never imported)
         and reported by `plugins()`, so a third-party package can never break a built-in.
         """
+        self.load_builtins()
         if name in self._entries:
             return self._entries[name]
         plugin = self._plugins.info(name) if self._plugins is not None else None
@@ -164,6 +210,7 @@ class Registry:
         """What the entry-point group offers, with load errors and clashes, without importing anything new."""
         if self._plugins is None:
             return []
+        self.load_builtins()  # a clash with a built-in is only seen once the built-ins are in
         infos = self._plugins.infos()
         for info in infos:
             if info.name in self._entries and info.error is None:

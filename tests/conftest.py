@@ -111,3 +111,15 @@ def _tp_with_closed_stdout(argv: list[str], buffered: bool) -> subprocess.Comple
 def tp_with_closed_stdout() -> Any:
     """Run the installed `tp` with a stdout nobody reads: tp_with_closed_stdout(argv, buffered)."""
     return _tp_with_closed_stdout
+
+
+@pytest.fixture
+def one_torch_thread() -> Iterator[None]:
+    """Torch on one thread for the test: on a CPU with few cores its thread pool spins against onnxruntime's
+    threads and costs more than it gains on tiny models. The cli/ and shipping/ tests use it for every test."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

@@ -1,55 +1,34 @@
-"""The component registries of the zoo. Torch-free: importing this registers nothing.
+"""The component registries of the zoo, and nothing else: importing this module imports no torch and
+no module that fills them.
 
-Built-ins register themselves when their module is imported (tp_plugin.models, tp_plugin.data);
-`load_builtins()` imports those modules explicitly. Third-party models come through the
-entry-point group `tp_plugin.models` and are imported only when built.
+Each registry names the package whose import registers its built-ins (`tp_plugin.models` for the
+model components, `tp_plugin.data` for the datasets) and imports it itself on its first lookup or
+listing, so `MODELS.build(...)` works without a set-up call; `load_builtins()` fills every registry
+at once. The MODELS contract checks are installed by tp_plugin.models (tp_plugin.models.protocol).
+Third-party models come through the entry-point group `tp_plugin.models` and are imported only when built.
 """
 
 from __future__ import annotations
 
-import typing
-from typing import Any
+from registry import Registry
 
-from registry import Entry, Registry
+MODEL_BUILTINS = ("tp_plugin.models",)
+"""The package that registers the built-in models and their components (it imports torch)."""
+DATASET_BUILTINS = ("tp_plugin.data",)
+"""The package that registers the built-in datasets (torch-free)."""
 
+MODELS = Registry("model", entry_point_group="tp_plugin.models", builtins=MODEL_BUILTINS)
+ENCODERS = Registry("encoder", builtins=MODEL_BUILTINS)  # pillarization + pillar feature encoder: points -> BEV
+BACKBONES = Registry("backbone", builtins=MODEL_BUILTINS)  # BEV pseudo-image -> feature map
+MEMORY = Registry("memory", builtins=MODEL_BUILTINS)  # recurrent units over the feature map
+MOTION = Registry("motion", builtins=MODEL_BUILTINS)  # ego-motion compensation of the hidden state
+HEADS = Registry("head", builtins=MODEL_BUILTINS)  # feature map -> head maps
+DATASETS = Registry("dataset", builtins=DATASET_BUILTINS)  # data sources: synthetic world, ZOD, recorded drives
 
-def _check_model_entry(entry: Entry) -> None:
-    """Registration-time contract check on the class a model builder says it returns (if it says)."""
-    try:
-        returned = typing.get_type_hints(entry.builder).get("return")
-    except Exception:  # unresolvable annotations: the built object is checked instead
-        return
-    if isinstance(returned, type):
-        from tp_plugin.models.protocol import check_detector_class
-
-        check_detector_class(returned, entry.name)
-
-
-def _check_model(obj: Any, name: str) -> None:
-    """Build-time contract check: every built model implements tp_plugin.models.protocol.Detector."""
-    from tp_plugin.models.protocol import check_detector
-
-    check_detector(obj, name)
-
-
-MODELS = Registry("model", entry_point_group="tp_plugin.models", check_entry=_check_model_entry,
-                  check_built=_check_model)
-ENCODERS = Registry("encoder")  # pillarization + pillar feature encoder: points -> BEV pseudo-image
-BACKBONES = Registry("backbone")  # BEV pseudo-image -> feature map
-MEMORY = Registry("memory")  # recurrent units over the feature map
-MOTION = Registry("motion")  # ego-motion compensation of the hidden state
-HEADS = Registry("head")  # feature map -> head maps
-DATASETS = Registry("dataset")  # data sources: synthetic world, ZOD, recorded drives
-
-_LOADED = False
+REGISTRIES = (MODELS, ENCODERS, BACKBONES, MEMORY, MOTION, HEADS, DATASETS)
 
 
 def load_builtins() -> None:
-    """Import the modules that register the built-in components (idempotent)."""
-    global _LOADED
-    if _LOADED:
-        return
-    import tp_plugin.data
-    import tp_plugin.models  # noqa: F401  (encoders, backbones, memory, motion, heads, models)
-
-    _LOADED = True
+    """Fill every registry now (idempotent). Optional: each registry fills itself on first use."""
+    for reg in REGISTRIES:
+        reg.load_builtins()

@@ -26,6 +26,9 @@ ColorBy = Literal["height", "age"]
 BoxColors = Literal["class", "source"]
 SOURCE_COLORS: dict[str, str] = {"ground truth": "#1a9641", "prediction": "#e6007e"}
 """Box colours by source (render_bev box_colors="source"): green ground truth, magenta predictions."""
+AGE_COLORS = ("#000000", "#8c8c8c")
+"""Point colours by scan age (--color age): the keyframe black, the oldest scan mid grey, which keeps a 3.4:1
+contrast with the white background (a ramp to white would draw the oldest scan white on white)."""
 MAX_RASTER_CELLS = 4000
 """Raster cells along the longer side of the view, at most (the figure is about 1,500 pixels wide)."""
 MAX_RINGS = 20
@@ -104,7 +107,8 @@ def render_bev(
         cmap = LinearSegmentedColormap.from_list("bev_height", ["#cfcfcf", "#8a8a8a", "#3a3a3a", "#000000"])
         vmin, vmax, label = -0.2, 3.0, "height above ground (m)"
     else:
-        cmap, vmin, vmax, label = "Greys_r", 0.0, max(len(past), 1) * 1.4, "scan age (scans before key)"
+        cmap = LinearSegmentedColormap.from_list("bev_age", list(AGE_COLORS))
+        vmin, vmax, label = 0.0, float(max(len(past), 1)), "scan age (scans before key)"
     shown = ax.imshow(image, origin="lower", extent=(*x_range, *y_range), cmap=cmap, vmin=vmin, vmax=vmax,
                       interpolation="nearest", aspect="equal")
     ax.set_facecolor("white")
@@ -138,7 +142,7 @@ def render_bev(
     if box_colors == "class":
         handles += [Line2D([], [], color=c, lw=3, label=n) for n, c in CLASS_COLORS.items()]
     if gt is not None and gt.ignore.any():
-        handles.append(Line2D([], [], color="grey", ls=":", lw=1.1, label="ignored (no points)"))
+        handles.append(Line2D([], [], color="grey", ls=":", lw=1.1, label="ignored"))
     ax.legend(handles=handles, loc="upper left", fontsize=8, framealpha=0.85)
     ax.set_xlim(*x_range)
     ax.set_ylim(*y_range)

@@ -1,6 +1,6 @@
 """`tp weights` and `--weights NAME` on `tp export`, `tp eval` and `tp run`: output, checks, exit codes.
 
-A temporary index folder holds real tiny models' weights; torch runs on one thread (shared 2-core box).
+A temporary index folder holds real tiny models' weights; torch runs on one thread (tests/conftest.py).
 """
 
 from __future__ import annotations

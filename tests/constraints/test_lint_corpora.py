@@ -12,6 +12,7 @@ import onnx
 import pytest
 
 from constraints import lint, load_target
+from constraints.formats import report_to_text
 
 TARGETS = ("orin-dla-trt10", "orin-dla-trt8.6", "gpu-trt10")
 LIGHT = os.path.join(os.path.dirname(onnx.__file__), "backend", "test", "data", "light")
@@ -55,7 +56,7 @@ def test_every_node_test_op_type_gets_a_consistent_verdict(node_cases, node_repo
     assert all(len(v) == len(TARGETS) for v in verdicts.values())
 
 
-# (case, target) -> (verdict, error rules): worked out by hand from dla_support.md and the case's graph
+# (case, target) -> (verdict, error rules): worked out by hand from the tables' sources and the case's graph
 EXPECTED_CASES = {
     ("test_lrn", "orin-dla-trt10"): ("pass", set()),  # 4-D input, size 3, opset 13
     ("test_maxpool_2d_default", "orin-dla-trt10"): ("fail", {"MOD006"}),  # opset 22 > 20
@@ -83,8 +84,8 @@ EXPECTED_CASES = {
 def test_checked_table_of_node_case_verdicts(node_reports):
     for (case, target), (verdict, errors) in EXPECTED_CASES.items():
         report = node_reports[target][case]
-        assert report.verdict == verdict, (case, target, report.to_text())
-        assert {f.rule for f in report.errors} == errors, (case, target, report.to_text())
+        assert report.verdict == verdict, (case, target, report_to_text(report))
+        assert {f.rule for f in report.errors} == errors, (case, target, report_to_text(report))
 
 
 # light CNN -> error (rule, op_type) set on orin-dla-trt10 without fallback
@@ -108,14 +109,14 @@ def test_light_cnns():
         name = os.path.basename(path)[:-5]
         onnx.checker.check_model(path, full_check=True)  # the corpus itself is valid ONNX
         gpu = lint(path, target="gpu-trt10")
-        assert gpu.findings == (), gpu.to_text()
+        assert gpu.findings == (), report_to_text(gpu)
         dla = lint(path)
-        assert {(f.rule, f.op_type) for f in dla.errors} == LIGHT_ERRORS[name], dla.to_text()
-        assert dla.summary["placement"]["folded"] > 0  # ConstantOfShape weights fold, they are not layers
+        assert {(f.rule, f.op_type) for f in dla.errors} == LIGHT_ERRORS[name], report_to_text(dla)
+        assert dla.summary.placement.folded > 0  # ConstantOfShape weights fold, they are not layers
         fallback = lint(path, allow_gpu_fallback=True)
-        part = fallback.summary["partition"]
+        part = fallback.summary.partition
         if name == "light_shufflenet":
             # every channel shuffle reshapes to 5-D (DLA batch 3): a new DLA graph each time [D1]
-            assert part["dla_subgraphs"] > 16 and fallback.by_rule("PRT001")
+            assert part.dla_subgraphs > 16 and fallback.by_rule("PRT001")
         else:
-            assert fallback.verdict == "pass" and part["dla_subgraphs"] <= 3 and part["dla_share"] > 0.75
+            assert fallback.verdict == "pass" and part.dla_subgraphs <= 3 and part.dla_share > 0.75

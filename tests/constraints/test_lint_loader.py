@@ -14,6 +14,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from constraints import ModelInputError, Report, lint
+from constraints.formats import report_to_json, report_to_text
+from constraints.sarif import report_to_sarif_json
 
 FUZZ = settings(max_examples=520,  # x2 tests: over 1000 mutated models
                 deadline=None, derandomize=True, database=None,
@@ -95,7 +97,7 @@ def test_external_data_over_2_gib_is_reported_not_loaded(tmp_path, builder):
     report = lint(str(tmp_path / "big.onnx"))
     assert report.verdict == "pass"
     assert "2.50 GiB" in report.by_rule("MOD009")[0].message
-    assert report.summary["external_data_bytes"] == 4 * count
+    assert report.summary.external_data_bytes == 4 * count
 
 
 @pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="needs POSIX named pipes")
@@ -116,8 +118,8 @@ def test_external_paths_outside_the_folder_are_never_opened(tmp_path, builder):
         path = _conv_model(builder, "w.data", str(sub))
         _point_weights_to(path, location)
         paths.append(path)
-    script = ("import json, sys\nfrom constraints import lint\n"
-              "print(json.dumps([lint(p).to_dict() for p in sys.argv[1:]]))")
+    script = ("import json, sys\nfrom constraints import lint\nfrom constraints.formats import report_to_dict\n"
+              "print(json.dumps([report_to_dict(lint(p)) for p in sys.argv[1:]]))")
     done = subprocess.run([sys.executable, "-c", script, *paths], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     reports = json.loads(done.stdout)
@@ -173,9 +175,10 @@ def _check(result_or_error) -> None:
         assert "\n" not in str(result_or_error)
         return
     assert isinstance(result_or_error, Report) and result_or_error.verdict in ("pass", "fail")
-    json.loads(result_or_error.to_json())
-    json.loads(result_or_error.to_sarif())
-    assert result_or_error.to_text().count("\n") == len(result_or_error.findings) + 1
+    json.loads(report_to_json(result_or_error))
+    json.loads(report_to_sarif_json(result_or_error))
+    warning = 1 if result_or_error.summary.relies_on_gpu_fallback else 0  # the GPU-fallback WARNING line
+    assert report_to_text(result_or_error).count("\n") == len(result_or_error.findings) + 1 + warning
 
 
 def _lint_or_error(source, target="orin-dla-trt10", fallback=False):

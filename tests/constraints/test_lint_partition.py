@@ -24,12 +24,12 @@ def _alternating(builder, gpu_ops: int):
 
 def test_hand_counted_partition(builder):
     report = lint(_alternating(builder, 2), allow_gpu_fallback=True)
-    part = report.summary["partition"]
+    part = report.summary.partition
     # relu0 | neg0 | relu1 | neg1 | relu2: three DLA subgraphs, four tensor crossings
-    assert part["dla_subgraphs"] == 3 and part["transitions"] == 4
-    assert part["dla_nodes"] == 3 and part["gpu_nodes"] == 2 and part["dla_share"] == 0.6
+    assert part.dla_subgraphs == 3 and part.transitions == 4
+    assert part.dla_nodes == 3 and part.gpu_nodes == 2 and part.dla_share == 0.6
     assert report.verdict == "pass" and {f.rule for f in report.warnings} == {"OPS001"}
-    assert [s["first"] for s in part["subgraphs"]] == ["relu0", "relu1", "relu2"]
+    assert [s.first for s in part.subgraphs] == ["relu0", "relu1", "relu2"]
     assert lint(_alternating(builder, 2)).verdict == "fail"  # no fallback: Neg is an error
 
 
@@ -48,9 +48,9 @@ def test_parallel_gpu_branch_splits_the_subgraph(builder):
     n = b.node("Neg", [a], "n", name="neg")
     r = b.node("Relu", [n], "r", name="relu_b")
     b.node("Add", [a, r], "y", name="add")
-    part = lint(b.output("y").build(), allow_gpu_fallback=True).summary["partition"]
-    assert part["dla_subgraphs"] == 2
-    assert [s["first"] for s in part["subgraphs"]] == ["relu_a", "relu_b"]
+    part = lint(b.output("y").build(), allow_gpu_fallback=True).summary.partition
+    assert part.dla_subgraphs == 2
+    assert [s.first for s in part.subgraphs] == ["relu_a", "relu_b"]
 
 
 def _random_graph(data) -> tuple[GraphIndex, list[str]]:

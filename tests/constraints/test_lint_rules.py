@@ -1,4 +1,4 @@
-"""Rules on hand-built graphs: each limit of dla_support.md fires on the node that breaks it."""
+"""Rules on hand-built graphs: each documented limit of the tables fires on the node that breaks it."""
 
 from __future__ import annotations
 
@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from constraints import lint
+from constraints.formats import report_to_text
 
 
 def _conv(b, cin=4, cout=8, k=3, hw=16, name="conv", **attrs):
@@ -17,7 +18,7 @@ def _conv(b, cin=4, cout=8, k=3, hw=16, name="conv", **attrs):
 
 def _only(report, node, rule, severity="error"):
     hits = [f for f in report.findings if f.rule == rule and f.node == node and f.severity == severity]
-    assert hits, f"no {severity} {rule} on {node}: {report.to_text()}"
+    assert hits, f"no {severity} {rule} on {node}: {report_to_text(report)}"
     return hits[0]
 
 
@@ -25,10 +26,10 @@ def test_dense_conv_gru_graph_passes_every_dla_target(builder, dense_graph):
     model = dense_graph(builder()).build()
     for target in ("orin-dla-trt10", "orin-dla-trt8.6", "gpu-trt10"):
         report = lint(model, target=target)
-        assert report.findings == (), report.to_text()
+        assert report.findings == (), report_to_text(report)
         assert report.verdict == "pass"
     report = lint(model)
-    assert report.summary["placement"]["dla"] == 14 and report.summary["dla_share"] == 1.0
+    assert report.summary.placement.dla == 14 and report.summary.dla_share == 1.0
 
 
 @pytest.mark.parametrize(("attrs", "k", "rule", "limit"), [
@@ -61,7 +62,8 @@ def test_conv3d_is_not_dla_and_names_the_node(builder):
 
 
 def test_cbuf_rule_matches_the_reference_examples(builder):
-    # dla_support.md 2.4: FP16 3x3, Cin=64 at W=512 -> 1 + 6 = 7 banks (passes); Cin=256 -> 1 + 24 (fails)
+    # the 8.4-era DLA guide's CBUF formula [G84]: FP16 3x3, Cin=64 at W=512 -> 1 + 6 = 7 banks (passes);
+    # Cin=256 -> 1 + 24 (fails)
     ok = lint(_conv(builder(), cin=64, cout=8, k=3, hw=512, pads=[1, 1, 1, 1]))
     assert "LIM113" not in {f.rule for f in ok.findings}
     bad = lint(_conv(builder(), cin=256, cout=8, k=3, hw=512, pads=[1, 1, 1, 1]))
@@ -206,8 +208,8 @@ def test_folded_constant_subgraphs_are_not_flagged(builder):
     shape = b.node("Shape", [y], "ys", name="shape")
     b.node("Reshape", [y, shape], "z", name="reshape")
     report = lint(b.output("z").declare("z", [1, 8, 8, 8]).build())
-    assert report.findings == (), report.to_text()
-    assert report.summary["placement"] == {"dla": 2, "gpu": 0, "folded": 2, "passthrough": 0}
+    assert report.findings == (), report_to_text(report)
+    assert report.summary.placement.model_dump() == {"dla": 2, "gpu": 0, "folded": 2, "passthrough": 0}
 
 
 def test_plugins_sparse_and_unverified(builder):

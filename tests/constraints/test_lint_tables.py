@@ -1,4 +1,4 @@
-"""Support tables: validation, citations, and a checked table of expected verdicts (dla_support.md)."""
+"""Support tables: validation, citations, and a checked table of expected verdicts (from the tables' sources)."""
 
 from __future__ import annotations
 
@@ -15,7 +15,8 @@ from constraints.targets import CHECKS, parse_table
 
 TARGETS = ("orin-dla-trt10", "orin-dla-trt8.6", "gpu-trt10")
 
-# Expected op status per target, written from shared/reference/dla_support.md section 1 and 4.
+# Expected op status per target, written from the tables' sources (NVIDIA's DLA layer restrictions [D1], the
+# TensorRT headers [H], the DLA-SW op matrix [SW], the onnx-tensorrt operator matrix [OX]).
 EXPECTED = {
     "orin-dla-trt10": {
         "native": "Conv ConvTranspose MaxPool AveragePool Relu Sigmoid Tanh LeakyRelu Clip PRelu Add Sub Mul Max "

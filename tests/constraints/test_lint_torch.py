@@ -11,6 +11,7 @@ import pytest
 import torch  # a project dependency; the linter itself (constraints/) never imports it
 
 from constraints import lint
+from constraints.formats import report_to_text
 
 
 class ConvGRUNet(torch.nn.Module):
@@ -76,9 +77,9 @@ def _errors(report):
 
 def test_conv2d_convgru_network_passes(exports):
     report = lint(exports["convgru"])
-    assert report.summary["opset"] == 20
-    assert report.findings == (), report.to_text()
-    assert report.summary["dla_share"] == 1.0
+    assert report.summary.opset == 20
+    assert report.findings == (), report_to_text(report)
+    assert report.summary.dla_share == 1.0
     assert lint(exports["convgru"], target="gpu-trt10").findings == ()
     assert _errors(lint(exports["convgru"], target="orin-dla-trt8.6")) == {("MOD006", "")}  # opset 20 > 17
     # opset 17 for TRT 8.6: the exporter's down-conversion may keep opset-18 attributes (Split
@@ -86,14 +87,14 @@ def test_conv2d_convgru_network_passes(exports):
     import onnx
 
     older = lint(exports["convgru17"], target="orin-dla-trt8.6")
-    assert older.summary["opset"] == 17
+    assert older.summary.opset == 17
     try:
         onnx.checker.check_model(exports["convgru17"])
     except onnx.checker.ValidationError as exc:
         assert [f.rule for f in older.errors] == ["MOD001"]
         assert str(exc).split("==>")[0].strip() in older.errors[0].message
     else:
-        assert older.errors == (), older.to_text()
+        assert older.errors == (), report_to_text(older)
 
 
 def test_conv3d_fails_naming_the_conv(exports):
@@ -112,7 +113,7 @@ def test_gru_fails_naming_the_gru(exports):
 @pytest.mark.parametrize("opset", [20, 23])
 def test_transformer_encoder_layer_fails_on_attention(exports, opset):
     report = lint(exports[f"transformer{opset}"])
-    assert report.summary["opset"] == opset
+    assert report.summary.opset == opset
     attention = [f for f in report.errors if f.rule == "POL001"]
     assert attention and all(f.node for f in attention)
     if opset == 20:  # decomposed: MatMul -> Softmax -> MatMul between activations

@@ -29,7 +29,7 @@ def test_synthetic_frame_with_gt_and_predictions(tmp_path, capsys, fast_ds):
     write_boxes_jsonl(tmp_path / "pred.jsonl", {frame.frame_id: pred})
     write_boxes_jsonl(tmp_path / "gt.jsonl", {frame.frame_id: frame.boxes})
     out = tmp_path / "bev.png"
-    rc = main(["viz", "--data", "synthetic", "--preset", "fast", "--index", "4", "--past", "3",
+    rc = main(["viz", "--data", "synthetic", "--preset", "fast", "--split", "train", "--index", "4", "--past", "3",
                "--pred", str(tmp_path / "pred.jsonl"), "--gt", str(tmp_path / "gt.jsonl"), "--out", str(out)])
     assert rc == 0 and is_png(out)
     said = capsys.readouterr().out

@@ -42,7 +42,7 @@ def test_prints_table_and_writes_json(files: tuple[Path, Path], tmp_path: Path,
     assert main(["eval", "--gt", str(gt), "--pred", str(pred), "--json", str(out)]) == 0
     text = capsys.readouterr().out
     expected = evaluate(read_boxes_jsonl(gt, "gt"), read_boxes_jsonl(pred, "pred"))
-    for needle in ("NDS", "mATE", "mASE", "mAOE", "mAP", "AP Vehicle", "AP Cyclists", "AP Pedestrian",
+    for needle in ("NDS", "mATE", "mASE", "mAOE", "mAP", "AP Vehicle", "AP VulnerableVehicle", "AP Pedestrian",
                    "[0, 50)", "[50, 100)", "[100, inf)", f"{expected.nds:.3f}", f"{expected.mate:.3f}"):
         assert needle in text, needle
     data = json.loads(out.read_text())

@@ -165,5 +165,5 @@ def test_json_contract_and_table() -> None:
                                     "Pedestrian": None}
     assert js["mATE"] == pytest.approx((r.classes["Vehicle"].ate + r.classes["VulnerableVehicle"].ate) / 2)
     text = format_report(r)
-    for needle in ("NDS", "mATE", "AP Cyclists", "[0, 50)", "[100, inf)", f"{r.nds:.3f}", "27 class names"):
+    for needle in ("NDS", "mATE", "AP VulnerableVehicle", "[0, 50)", "[100, inf)", f"{r.nds:.3f}", "27 class names"):
         assert needle in text

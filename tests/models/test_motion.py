@@ -207,7 +207,7 @@ def test_stage_plan_reach_and_kernels() -> None:
 
 def test_registry_variants_build_validate_and_round_trip() -> None:
     for cfg in ({"type": "conv", "channels": 8, "max_shift_cells": 9, "chunk_channels": 4},
-                {"type": "interpolation", "channels": 8, "x_range": [0, 25.6], "y_range": [-12.8, 12.8]},
+                {"type": "interpolation", "channels": 8},
                 {"type": "preprocessing", "channels": 8}):
         module = MOTION.build(cfg)
         assert module.channels == 8

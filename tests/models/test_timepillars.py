@@ -12,10 +12,10 @@ import torch
 from registry import ConfigError
 from tp_plugin.data.transforms import pose_from_xy_yaw, reduce_to_2d, relative_transform
 from tp_plugin.data.types import BevGrid, Frame, Scan
-from tp_plugin.models.aux import aux_occupancy_loss, previous_occupancy_target
 from tp_plugin.models.detectors.timepillars import PointWindow, TimePillars
 from tp_plugin.models.detectors.timepillars_config import variant_config
 from tp_plugin.models.head import HeadOutput
+from tp_plugin.models.occupancy import aux_occupancy_loss, previous_occupancy_target
 from tp_plugin.models.protocol import RecurrentDetector, SequenceBatch
 from tp_plugin.registries import MODELS, load_builtins
 
@@ -248,5 +248,6 @@ def test_bad_inputs_and_configs_give_clear_errors() -> None:
         MODELS.build({**cfg, "head": {**cfg["head"], "in_channels": 96}})
     with pytest.raises(ConfigError, match="max_shift_cells"):
         MODELS.build({**cfg, "memory_placement": "before_backbone", "head": {**cfg["head"], "in_channels": 96}})
-    with pytest.raises(ConfigError, match="interpolation"):
-        MODELS.build({**cfg, "motion": {"type": "interpolation", "channels": 16}})
+    with pytest.raises(ConfigError, match=r"motion\.x_range \(\[0\.0, 120\.0\]\) is no longer a setting: the "
+                                          r"interpolation warp works on the memory grid \(x_range \(0\.0, 25\.6\)\)"):
+        MODELS.build({**cfg, "motion": {"type": "interpolation", "channels": 16, "x_range": [0.0, 120.0]}})

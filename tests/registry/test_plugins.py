@@ -56,7 +56,7 @@ def test_plugin_model_without_the_detector_contract_is_refused_naming_the_member
 
 def test_built_object_without_the_contract_is_refused_at_build():
     from registry import ConfigModel, ContractError, Entry, Registry
-    from tp_plugin.registries import _check_model, _check_model_entry
+    from tp_plugin.models.protocol import check_detector, check_detector_entry
 
     class Cfg(ConfigModel):
         width: int = 2
@@ -64,7 +64,7 @@ def test_built_object_without_the_contract_is_refused_at_build():
     def unannotated(cfg: Cfg):  # no return annotation: only the built object can be checked
         return torch.nn.Conv2d(cfg.width, cfg.width, 1)
 
-    reg = Registry("model", check_entry=_check_model_entry, check_built=_check_model)
+    reg = Registry("model", check_entry=check_detector_entry, check_built=check_detector)
     reg.add(Entry("bare", unannotated, Cfg))
     with pytest.raises(ContractError, match=r"model 'bare' is refused: .*missing encoder, dense, n_points"):
         reg.build({"type": "bare"})

@@ -63,7 +63,8 @@ def test_timepillars_variants_follow_the_protocol(study, tmp_path):
         (True, 0.8), (False, 0.8), (True, None), (False, None)]
     assert resolved(study, "abl_before_backbone", tmp_path)["model"]["memory_placement"] == "before_backbone"
     assert resolved(study, "abl_interpolation", tmp_path)["model"]["motion"]["type"] == "interpolation"
-    assert resolved(study, "abl_preprocessing", tmp_path)["model"]["motion"]["num_scans"] == 3
+    preprocessing = resolved(study, "abl_preprocessing", tmp_path)["model"]  # the window is the model's num_scans
+    assert preprocessing["num_scans"] == 3 and preprocessing["motion"] == {"type": "preprocessing", "channels": 16}
     ablations = {v.steps for v in study.VARIANTS if v.name.startswith("abl_")}
     assert ablations == {study.ABLATION_STEPS}  # one equal budget inside the ablation group
 

@@ -45,9 +45,11 @@ def register_synthetic_drive(actions: Any) -> None:
     p.add_argument("--scans-per-frame", type=int, default=3, metavar="S",
                    help="scans written per scene: the keyframe and S-1 past scans (default 3; 1 .. 1+num_past)")
     p.add_argument("--seed", type=int, default=0, help="world seed (default 0)")
-    p.add_argument("--lidar", choices=["paper", "fast"], default="paper",
-                   help="128-beam 'paper' LiDAR (default; the lite-120m training data) or the 32-beam 'fast' one "
-                        "(the synthetic 'fast' preset, as tp eval --data-preset fast)")
+    p.add_argument("--data-preset", choices=["paper", "fast"], default="paper",
+                   help="the synthetic dataset preset: 128-beam 'paper' LiDAR (default; the lite-120m training data) "
+                        "or the 32-beam 'fast' one (as tp eval and tp run --data-preset fast)")
+    p.add_argument("--lidar", dest="data_preset", choices=["paper", "fast"], default=argparse.SUPPRESS,
+                   help=argparse.SUPPRESS)  # the old name of --data-preset
     p.add_argument("--start", type=int, default=0, metavar="I", help="dataset index of the first scene (default 0)")
     p.add_argument("--quiet", action="store_true", help="no line per scene, only the summary")
     p.set_defaults(func=run_synthetic_drive)
@@ -90,7 +92,7 @@ def run_synthetic_drive(args: argparse.Namespace) -> int:
         raise CLIError(f"--seed and --start must be >= 0, got {args.seed} and {args.start}")
     if args.start + args.frames > MAX_FRAMES_PER_SPLIT:
         raise CLIError(f"--start + --frames must be <= {MAX_FRAMES_PER_SPLIT}, got {args.start + args.frames}")
-    dataset = synthetic_dataset(args.lidar, args.split, args.seed, args.start + args.frames)
+    dataset = synthetic_dataset(args.data_preset, args.split, args.seed, args.start + args.frames)
     limit = 1 + dataset.settings.num_past
     if not 1 <= args.scans_per_frame <= limit:
         raise CLIError(f"--scans-per-frame must be in [1, {limit}] (the keyframe and up to num_past = "
@@ -107,7 +109,7 @@ def run_synthetic_drive(args: argparse.Namespace) -> int:
             yield DriveFrame(rendered.frame_id, scans, rendered.boxes)
 
     s = dataset.settings
-    description = {"source": "synthetic", "split": s.split, "seed": s.seed, "lidar": args.lidar,
+    description = {"source": "synthetic", "split": s.split, "seed": s.seed, "lidar": args.data_preset,
                    "start": args.start, "scans_per_frame": args.scans_per_frame,
                    "ignore_rule": f"a box with no point in any of the keyframe's 1 + num_past ({s.num_past}) scans",
                    "world": {k: v for k, v in dataset.config.items() if k != "num_frames"}}

@@ -79,8 +79,8 @@ class Demo:
             "drive": {"split": "val", "seed": args.seed, "scenes": len(frames), "scans_per_scene": d.SCANS,
                       "points_per_scan": int(points), "annotated_objects": boxes},
             "export": {"directory": str(final / "export"), "target": d.TARGET, "verdict": result.report.verdict,
-                       "counts": result.report.counts(), "dla_share": result.report.summary.get("dla_share"),
-                       "files": result.manifest["files"]},
+                       "counts": result.report.counts(), "dla_share": result.report.summary.dla_share,
+                       "files": {f: e.model_dump() for f, e in result.manifest.files.items()}},
             "parity": {"passed": parity.passed, "tolerance": parity.tolerance, "steps": parity.steps,
                        "worst_relative": parity.worst.relative,
                        "worst_at": f"{parity.worst.case} / {parity.worst.output}",
@@ -126,7 +126,9 @@ class Demo:
         t0 = self._step(3, f"exporting encoder.onnx + dense.onnx and linting dense.onnx for {d.TARGET}")
         result = ship(model, self.out / "export", target=d.TARGET, preset=entry.preset, checkpoint=entry.path,
                       weights=entry.name)
-        lint_text = result.report.to_text()
+        from constraints.formats import report_to_text
+
+        lint_text = report_to_text(result.report)
         write_text_atomic(self.out / "lint_dense.txt", lint_text + "\n")
         print("      " + lint_text.splitlines()[0])
         self._done("export", t0)
@@ -218,7 +220,18 @@ def summary_markdown(s: dict[str, Any], lint_text: str, parity_text: str) -> str
         "",
         "Files: " + ", ".join(f"`{Path(p).name}`" for p in s["files"].values()),
         "",
-        "Next: `tp eval --gt ground_truth.jsonl --pred predictions.jsonl`, `tp weights`, "
-        "`tp-lint export/dense.onnx`.",
+        next_steps(s),
         "",
     ])
+
+
+def next_steps(s: dict[str, Any]) -> str:
+    """The commands summary.md suggests, with the paths `tp demo` wrote (as its --out spelt them), so they
+    work from the folder the demo ran in."""
+    import shlex
+
+    files = s["files"]
+    gt, pred = shlex.quote(files["ground_truth.jsonl"]), shlex.quote(files["predictions.jsonl"])
+    dense = shlex.quote(str(Path(s["export"]["directory"]) / "dense.onnx"))
+    where = "" if Path(files["summary.md"]).is_absolute() else ", from the folder where tp demo ran"
+    return f"Next{where}: `tp eval --gt {gt} --pred {pred}`, `tp weights`, `tp-lint {dense}`."

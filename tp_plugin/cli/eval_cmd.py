@@ -176,8 +176,11 @@ def _run_model(args: argparse.Namespace) -> tuple[dict, dict]:
     print(f"running {args.model}{'/' + args.preset if args.preset else ''} on {count} {args.data} "
           f"{args.split} frame(s) ...", file=sys.stderr)
     skipped: list[str] = []
-    gt, pred = predict_frames(model, readable_frames(dataset, count, skipped), post, args.batch_size, device,
-                              past_scans=args.past_scans)
+    from .progress import counting
+
+    with counting(count, "tp eval") as progress:
+        gt, pred = predict_frames(model, readable_frames(dataset, count, skipped), post, args.batch_size, device,
+                                  progress=progress, past_scans=args.past_scans)
     if skipped:
         print(f"note: skipped {len(skipped)} unreadable frame(s) of {count}: {'; '.join(skipped[:3])}"
               f"{' ...' if len(skipped) > 3 else ''}", file=sys.stderr)

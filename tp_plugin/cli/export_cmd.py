@@ -110,8 +110,10 @@ def run(args: argparse.Namespace) -> int:
         else:
             model = build_untrained(config)
     init_seed = None if checkpoint or args.weights else UNTRAINED_SEED
+    what = f"{args.model}{f' ({args.preset})' if args.preset else ''}"
     result = ship(model, out, target=target, allow_gpu_fallback=args.allow_gpu_fallback, preset=args.preset,
-                  opset=opset, checkpoint=checkpoint, weights=args.weights, init_seed=init_seed)
+                  opset=opset, checkpoint=checkpoint, weights=args.weights, init_seed=init_seed,
+                  progress=f"tp export: {what}: exporting the two graphs, linting dense.onnx for {target}")
     print(format_result(result, args.model, args.preset))
     return 0
 
@@ -129,18 +131,26 @@ def build_untrained(config: dict[str, Any], seed: int = UNTRAINED_SEED) -> Any:
 
 def ship(model: Any, out: str | Path, *, target: str | None = None, allow_gpu_fallback: bool = False,
          preset: str | None = None, opset: int | None = None, checkpoint: str | Path | None = None,
-         weights: str | None = None, init_seed: int | None = None) -> Any:
-    """export() through the ship gate, its refusals as CLIError: exit 1 on a lint fail or export failure."""
+         weights: str | None = None, init_seed: int | None = None, progress: str | None = None) -> Any:
+    """export() through the ship gate, its refusals as CLIError: exit 1 on a lint fail or export failure.
+
+    `progress`: the text of an elapsed-time line on stderr while it runs (a terminal only; see .progress).
+    """
     from constraints.errors import LintError, TargetError
     from tp_plugin.export import DEFAULT_TARGET, OPSET, DestinationError, ExportFailure, export
 
+    from .progress import elapsed
+
     target = target or DEFAULT_TARGET
     try:
-        return export(model, out, target=target, allow_gpu_fallback=allow_gpu_fallback, preset=preset,
-                      opset=OPSET if opset is None else opset, checkpoint=checkpoint, weights=weights,
-                      init_seed=init_seed)
+        with elapsed(progress or "", quiet=progress is None):  # closed (line cleared) before a report prints
+            return export(model, out, target=target, allow_gpu_fallback=allow_gpu_fallback, preset=preset,
+                          opset=OPSET if opset is None else opset, checkpoint=checkpoint, weights=weights,
+                          init_seed=init_seed)
     except LintError as exc:
-        print(exc.report.to_text())
+        from constraints.formats import report_to_text
+
+        print(report_to_text(exc.report))
         raise CLIError(f"refused: dense.onnx fails {target} ({exc.report.counts()['error']} error(s)); "
                        f"nothing written to {out}", code=1) from None
     except (DestinationError, TargetError) as exc:
@@ -163,24 +173,24 @@ def _check_target(target: str) -> None:
 def format_result(result: Any, name: str, preset: str | None) -> str:
     """A few lines: where it went, each graph's I/O and size, the lint verdict."""
 
-    def io(specs: list[dict[str, Any]]) -> str:
-        return ", ".join(f"{t['name']} {tuple(t['shape'])}" for t in specs)
+    def io(specs: list[Any]) -> str:
+        return ", ".join(f"{t.name} {tuple(t.shape)}" for t in specs)
 
-    m = result.manifest
-    weights = f" with weights {m['weights']}" if m.get("weights") else ""
-    if m.get("untrained"):
-        weights = f" with UNTRAINED weights (random initialisation, seed {m['init_seed']})"
+    m = result.manifest  # an ExportManifest
+    weights = f" with weights {m.weights}" if m.weights else ""
+    if m.untrained:
+        weights = f" with UNTRAINED weights (random initialisation, seed {m.init_seed})"
     lines = [f"exported {name}{f' (preset {preset})' if preset else ''}{weights} to {result.directory}"]
-    for file, spec in m["graphs"].items():
-        size = m["files"][file]["bytes"] / 1e6
-        lines.append(f"  {file:<13} {io(spec['inputs'])} -> {io(spec['outputs'])}  [{size:.1f} MB, "
-                     f"sha256 {m['files'][file]['sha256'][:12]}]")
+    for file, spec in m.graphs.items():
+        size = m.files[file].bytes / 1e6
+        lines.append(f"  {file:<13} {io(spec.inputs)} -> {io(spec.outputs)}  [{size:.1f} MB, "
+                     f"sha256 {m.files[file].sha256[:12]}]")
     counts = result.report.counts()
-    lines.append(f"lint dense.onnx for {m['target']}: {result.report.verdict} ({counts['error']} errors, "
+    lines.append(f"lint dense.onnx for {m.target}: {result.report.verdict} ({counts['error']} errors, "
                  f"{counts['warning']} warnings, {counts['info']} info)"
-                 + (" with GPU fallback allowed" if m["allow_gpu_fallback"] else ""))
+                 + (" with GPU fallback allowed" if m.allow_gpu_fallback else ""))
     lines.append(f"manifest: {result.directory / 'manifest.json'}")
-    if m.get("untrained"):
+    if m.untrained:
         lines.append("note: the weights are untrained (the manifest says \"untrained\": true): the graphs are for "
                      "checking shapes, lint and latency only; pass --checkpoint FILE or --weights NAME to ship a "
                      "trained model")

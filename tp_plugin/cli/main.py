@@ -32,19 +32,30 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
+LINT = "lint"
+"""`tp lint ARGS` is `tp-lint ARGS` (constraints.cli.main): the same arguments, output and exit codes."""
+
+
 def make_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="tp", description="TimePillars model zoo: build, export, lint, run, evaluate.")
     parser.add_argument("--version", action="version", version=f"tp-plugin {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name in COMMANDS:
         importlib.import_module(f"tp_plugin.cli.{name}").register(sub)
+    # listed for --help only: main() hands `tp lint ...` to tp-lint before this parser sees it
+    sub.add_parser(LINT, help="lint an ONNX graph for the DLA/TensorRT (the same as tp-lint)", add_help=False)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
+    arguments = list(sys.argv[1:] if argv is None else argv)
+    if arguments[:1] == [LINT]:
+        from constraints.cli import main as lint_main
+
+        return lint_main(arguments[1:])
     parser = make_parser()
     try:
-        args = parser.parse_args(argv)
+        args = parser.parse_args(arguments)
     except SystemExit as exc:  # --help and --version (0), usage errors (2): a return code, as for commands
         return exc.code if isinstance(exc.code, int) else 2
     if getattr(args, "func", None) is None:

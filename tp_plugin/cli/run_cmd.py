@@ -20,6 +20,8 @@ from .errors import CLIError, check_output, drop_stdout
 # the option that sets each BreakPolicy / PostprocessConfig field, for error messages
 FLAGS = {"max_time_gap_s": "--max-time-gap", "max_translation_m": "--max-translation",
          "max_rotation_rad": "--max-rotation", "score_threshold": "--score-threshold"}
+DATA_PRESETS = ("auto", "fast", "paper")
+"""--data-preset choices: the synthetic dataset's presets, or auto (chosen by the model's range)."""
 
 
 def register(sub: Any) -> None:
@@ -37,8 +39,11 @@ def register(sub: Any) -> None:
     src.add_argument("--scans", metavar="FOLDER", help="a recorded drive: *.npy scans + poses.jsonl")
     p.add_argument("--frames", type=int, default=20, help="synthetic: number of scans (default 20)")
     p.add_argument("--seed", type=int, default=0, help="synthetic: world seed (default 0)")
-    p.add_argument("--lidar", choices=["auto", "fast", "paper"], default="auto",
-                   help="synthetic: 32-beam 'fast' or 128-beam 'paper' LiDAR (auto: paper for grids over 50 m)")
+    p.add_argument("--data-preset", choices=DATA_PRESETS, default="auto",
+                   help="synthetic: the dataset preset, 32-beam 'fast' or 128-beam 'paper' LiDAR (auto: paper for "
+                        "grids over 50 m)")
+    p.add_argument("--lidar", dest="data_preset", choices=DATA_PRESETS, default=argparse.SUPPRESS,
+                   help=argparse.SUPPRESS)  # the old name of --data-preset
     p.add_argument("--out", default=None, metavar="PRED.jsonl", help="write detections as JSON Lines")
     p.add_argument("--gt", default=None, metavar="GT.jsonl", help="synthetic: also write the ground truth")
     ext = p.add_mutually_exclusive_group()
@@ -109,12 +114,18 @@ def _synthetic(args: argparse.Namespace, detector: Any) -> Iterator[tuple[str, A
         raise CLIError(f"--frames must be in [1, 10000], got {args.frames}")
     if args.seed < 0:
         raise CLIError(f"--seed must be >= 0, got {args.seed}")
-    lidar = args.lidar
-    if lidar == "auto":
-        lidar = "paper" if detector.grid.x_range[1] - detector.grid.x_range[0] > 50.0 else "fast"
-    seq = synthetic_sequence(args.frames, seed=args.seed, grid=detector.grid, preset=lidar)
+    preset = args.data_preset
+    if preset == "auto":
+        preset = "paper" if detector.grid.x_range[1] - detector.grid.x_range[0] > 50.0 else "fast"
+    seq = synthetic_sequence(args.frames, seed=args.seed, grid=detector.grid, preset=preset)
     for k, (scan, boxes) in enumerate(zip(seq.scans, seq.boxes, strict=True)):
-        yield f"{seq.sequence_id}-{k:04d}", scan, boxes, False
+        yield synthetic_frame_id(seq.sequence_id, len(seq.scans) - 1 - k), scan, boxes, False
+
+
+def synthetic_frame_id(keyframe_id: str, back: int) -> str:
+    """The frame id of the scan `back` scans before a synthetic keyframe: the keyframe's own dataset id
+    (what `tp viz --data synthetic` and `tp eval` call it), `<id>-pastNN` before it, as `tp data` names files."""
+    return keyframe_id if back == 0 else f"{keyframe_id}-past{back:02d}"
 
 
 def _drive_stream(drive: Any, warn: _Warnings) -> Iterator[tuple[str, Any, Any, bool]]:
@@ -235,6 +246,6 @@ def format_summary(detector: Any, totals: list[float], resets: int, boxes: int) 
     med = statistics.median(totals)
     steady = totals[1:] or totals  # the first frame pays onnxruntime's warm-up
     kind = "recurrent" if detector.recurrent else "single-pass"
-    return (f"{len(totals)} frames of {detector.manifest['model']} ({kind}): latency median {med:.1f} ms "
+    return (f"{len(totals)} frames of {detector.manifest.model} ({kind}): latency median {med:.1f} ms "
             f"(after the first frame {statistics.median(steady):.1f} ms, "
             f"max {max(steady):.1f} ms), {resets} state reset(s), {boxes} boxes")

@@ -1,7 +1,7 @@
 """`tp viz`: a bird's-eye-view PNG of a keyframe with its past scans and boxes.
 
     tp viz --data synthetic [--split val] [--index I] [--pred PRED.jsonl] [--gt GT.jsonl] --out FILE.png
-    tp viz --data zod --root PATH [--preset mini] [--split val] [--index I] --out FILE.png
+    tp viz --data zod --root PATH [--data-preset mini] [--split val] [--index I] --out FILE.png
     tp viz --scans FOLDER [--index I] [--sensor-height H | --extrinsic E.json] [--pred ...] --out FILE.png
 """
 
@@ -19,6 +19,8 @@ if TYPE_CHECKING:
     from tp_plugin.data.types import Boxes, Scan
 
 _Source = tuple["Scan", list["Scan"], "Boxes | None", str]
+DEFAULT_SPLIT = "val"
+"""The split drawn without --split: the one `tp run --data synthetic` streams and `tp eval` scores."""
 
 
 def register(sub: Any) -> None:
@@ -28,9 +30,12 @@ def register(sub: Any) -> None:
     src.add_argument("--data", metavar="NAME", help="a registered dataset, e.g. synthetic")
     src.add_argument("--scans", metavar="FOLDER", help="a recorded drive: .npy scans + poses.jsonl")
     p.add_argument("--index", type=int, default=0, help="frame (or usable scan) index, default 0")
-    p.add_argument("--split", default=None, help="dataset split: train, val or test")
+    p.add_argument("--split", default=None, help=f"dataset split: train, val or test (default {DEFAULT_SPLIT}, "
+                   "as tp run and tp eval)")
     p.add_argument("--seed", type=int, default=None, help="dataset seed")
-    p.add_argument("--preset", default=None, help="dataset preset, e.g. fast (cheap LiDAR) or paper; mini for zod")
+    p.add_argument("--data-preset", default=None, metavar="NAME",
+                   help="dataset preset, e.g. fast (cheap LiDAR) or paper for synthetic, mini for zod")
+    p.add_argument("--preset", dest="data_preset", default=argparse.SUPPRESS, help=argparse.SUPPRESS)  # old name
     p.add_argument("--root", default=None, metavar="PATH", help="--data zod: the dataset folder")
     p.add_argument("--past", type=int, default=None, help="past scans to draw (default: all the frame has; "
                    "10 for --scans)")
@@ -94,7 +99,9 @@ def _from_dataset(args: argparse.Namespace) -> _Source:
         raise CLIError("--sensor-height and --extrinsic apply to --scans only")
     registries.load_builtins()
     reg = registries.DATASETS
-    cfg = reg.preset_config(args.data, args.preset) if args.preset else reg.default_config(args.data)
+    cfg = reg.preset_config(args.data, args.data_preset) if args.data_preset else reg.default_config(args.data)
+    if "split" in cfg:
+        cfg["split"] = DEFAULT_SPLIT
     for key in ("split", "seed", "root"):
         value = getattr(args, key)
         if value is not None:
@@ -123,8 +130,8 @@ def _from_drive(args: argparse.Namespace) -> _Source:
     """The chosen scan of a recorded drive and the scans before it (no boxes: a drive has none)."""
     from tp_plugin.data.drive import DriveError, RecordedDrive, load_extrinsic
 
-    if args.split or args.seed is not None or args.preset or args.root:
-        raise CLIError("--split, --seed, --preset and --root apply to --data only")
+    if args.split or args.seed is not None or args.data_preset or args.root:
+        raise CLIError("--split, --seed, --data-preset and --root apply to --data only")
     try:
         extrinsic = load_extrinsic(args.extrinsic) if args.extrinsic else None
         drive = RecordedDrive(args.scans, sensor_height=args.sensor_height, extrinsic=extrinsic)

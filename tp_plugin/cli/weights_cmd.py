@@ -96,24 +96,23 @@ def export_cache_dir() -> Path:
     return Path(base) / "tp-plugin" / "exports"
 
 
-def exported_sha256(manifest: dict[str, Any]) -> str | None:
-    """The sha256 of the checkpoint an export manifest records, or None (no checkpoint)."""
-    checkpoint = manifest.get("checkpoint")
-    return checkpoint.get("sha256") if isinstance(checkpoint, dict) else None
+def exported_sha256(manifest: Any) -> str | None:
+    """The sha256 of the checkpoint an export manifest (`ExportManifest`) records, or None (no checkpoint)."""
+    return None if manifest.checkpoint is None else str(manifest.checkpoint.sha256)
 
 
 def check_exported_from(directory: str | os.PathLike[str], entry: Any) -> None:
     """CLIError unless the export in `directory` was made from the weights of `entry` (manifest sha256)."""
-    from tp_plugin.export.manifest import ManifestError, read_manifest
+    from tp_plugin.export.manifest import ManifestError, load_manifest
 
     try:
-        manifest = read_manifest(directory, verify=False)  # the runtime verifies the graphs when it loads them
+        manifest = load_manifest(directory, verify=False)  # the runtime verifies the graphs when it loads them
     except ManifestError as exc:
         raise CLIError(str(exc)) from None
     sha = exported_sha256(manifest)
     if sha != entry.sha256:
         source = "no checkpoint" if sha is None else \
-            f"checkpoint {manifest['checkpoint'].get('file')} (sha256 {str(sha)[:12]})"
+            f"checkpoint {manifest.checkpoint.file} (sha256 {str(sha)[:12]})"
         raise CLIError(f"{directory} was exported from {source}, not from weights {entry.name!r} "
                        f"(sha256 {entry.sha256[:12]}); omit DIR to run the weights themselves")
 
@@ -147,12 +146,12 @@ def cached_export(entry: Any) -> Path:
 def _reusable(folder: Path, entry: Any) -> bool:
     """Whether the cached export verifies, records these weights and was made by the running versions."""
     from tp_plugin.export.gate import versions
-    from tp_plugin.export.manifest import ManifestError, read_manifest
+    from tp_plugin.export.manifest import ManifestError, load_manifest
 
     if not folder.is_dir():
         return False
     try:
-        manifest = read_manifest(folder)
+        manifest = load_manifest(folder)
     except (ManifestError, OSError):
         return False  # an incomplete or changed export: made again (the gate replaces it atomically)
-    return exported_sha256(manifest) == entry.sha256 and manifest.get("versions") == versions()
+    return exported_sha256(manifest) == entry.sha256 and manifest.versions == versions()

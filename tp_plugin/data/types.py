@@ -147,3 +147,41 @@ class BevGrid:
     def downsampled(self, stride: int) -> BevGrid:
         """The same extent with cells `stride` times larger (the head's output grid)."""
         return BevGrid(self.x_range, self.y_range, self.z_range, self.cell_size * stride)
+
+    def to_json(self) -> dict[str, object]:
+        """The grid as JSON: {"x_range": [lo, hi], "y_range", "z_range", "cell_size"} (the export manifest's form)."""
+        return {"x_range": [float(v) for v in self.x_range], "y_range": [float(v) for v in self.y_range],
+                "z_range": [float(v) for v in self.z_range], "cell_size": float(self.cell_size)}
+
+    @classmethod
+    def from_json(cls, data: object) -> BevGrid:
+        """The grid of `to_json`'s form; ValueError (one line, naming the key) for anything else."""
+        keys = ("x_range", "y_range", "z_range", "cell_size")
+        if not isinstance(data, dict):
+            raise ValueError(f"a grid is an object with {', '.join(keys)}, got {type(data).__name__}")
+        unknown, missing = sorted(set(data) - set(keys)), [k for k in keys if k not in data]
+        if unknown or missing:
+            raise ValueError("grid " + "; ".join([*(f"has unknown key {k!r}" for k in unknown),
+                                                  *(f"misses key {k!r}" for k in missing)]))
+
+        def number(key: str, value: object) -> float:
+            if isinstance(value, bool) or not isinstance(value, int | float) or not np.isfinite(value):
+                raise ValueError(f"{key} must hold finite numbers, got {value!r}")
+            return float(value)
+
+        ranges: list[tuple[float, float]] = []
+        for key in keys[:3]:
+            pair = data[key]
+            if not isinstance(pair, list | tuple) or len(pair) != 2:
+                raise ValueError(f"{key} must be [low, high], got {pair!r}")
+            low, high = number(key, pair[0]), number(key, pair[1])
+            if not low < high:
+                raise ValueError(f"{key} must have low < high, got {list(pair)}")
+            ranges.append((low, high))
+        cell = number("cell_size", data["cell_size"])
+        if cell <= 0:
+            raise ValueError(f"cell_size must be > 0, got {cell:g}")
+        grid = cls(ranges[0], ranges[1], ranges[2], cell)
+        if grid.nx < 1 or grid.ny < 1:
+            raise ValueError(f"cell_size {cell:g} is larger than the grid's extent")
+        return grid

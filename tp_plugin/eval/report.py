@@ -24,7 +24,6 @@ from tp_plugin.data.types import CLASS_NAMES
 from tp_plugin.eval.metrics import EvalResult
 
 SUMMARY_KEYS = ("NDS", "mAP", "mATE", "mASE", "mAOE")
-SHORT_NAMES = {"Vehicle": "Vehicle", "VulnerableVehicle": "Cyclists", "Pedestrian": "Pedestrian"}
 
 
 def result_to_json(result: EvalResult) -> dict[str, Any]:
@@ -53,14 +52,13 @@ def write_json(path: str | os.PathLike[str], result: EvalResult) -> None:
 def format_report(result: EvalResult) -> str:
     """The text report: summary + per-class AP (Table 3), per-class errors, AP per range bin (Table 4)."""
     cfg = result.settings
-    short = [SHORT_NAMES.get(n, n) for n in CLASS_NAMES]
     lines = [
         f"ZOD / nuScenes-style detection metrics: {result.num_frames} frames, "
         f"range (0, {cfg.max_range:g}] m, match on BEV centre distance "
         f"{'/'.join(format(t, 'g') for t in cfg.dist_ths)} m, TP errors at {cfg.dist_th_tp:g} m",
         "",
     ]
-    head = ["NDS", "mATE", "mASE", "mAOE", "mAP"] + [f"AP {s}" for s in short]
+    head = ["NDS", "mATE", "mASE", "mAOE", "mAP"] + [f"AP {name}" for name in CLASS_NAMES]  # the classes' own names
     row = [result.nds, result.mate, result.mase, result.maoe, result.map]
     row += [None if result.classes[n] is None else result.classes[n].ap for n in CLASS_NAMES]
     lines += _table(head, [row])

@@ -20,6 +20,8 @@ _EXPORTS = {
     "ENCODER_FILE": "graphs",
     "DENSE_FILE": "graphs",
     "read_manifest": "manifest",
+    "load_manifest": "manifest",
+    "ExportManifest": "manifest",
     "ManifestError": "manifest",
     "MANIFEST_NAME": "manifest",
     "DestinationError": "staging",

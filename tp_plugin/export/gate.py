@@ -20,7 +20,16 @@ from torch import nn
 from tp_plugin import __version__
 
 from .graphs import DENSE_FILE, ENCODER_FILE, OPSET, GraphSpec, export_graphs, is_recurrent
-from .manifest import FORMAT, FORMAT_VERSION, MANIFEST_NAME, file_entries, sha256_file, write_json_atomic
+from .manifest import (
+    CheckpointRef,
+    ExportManifest,
+    GraphIO,
+    LintRecord,
+    RuntimeSpec,
+    Versions,
+    file_entries,
+    sha256_file,
+)
 from .staging import StagedDir
 
 if TYPE_CHECKING:
@@ -36,7 +45,7 @@ class ExportResult:
     """What a passing export wrote: the directory, its manifest and the dense graph's lint report."""
 
     directory: Path
-    manifest: dict[str, Any]
+    manifest: ExportManifest
     report: Report
     encoder_report: Report | None
     graphs: dict[str, GraphSpec]
@@ -50,12 +59,7 @@ def model_identity(model: nn.Module) -> tuple[str, dict[str, Any] | None]:
     return type(model).__name__, None
 
 
-def grid_dict(g: Any) -> dict[str, Any]:
-    return {"x_range": list(g.x_range), "y_range": list(g.y_range), "z_range": list(g.z_range),
-            "cell_size": g.cell_size}
-
-
-def runtime_spec(model: nn.Module) -> dict[str, Any]:
+def runtime_spec(model: nn.Module) -> RuntimeSpec:
     """What the streaming runtime needs besides the graphs: grids, N_t, point columns, the state mode.
 
     `state`: "none" (single pass), "hidden" (h_new is fed back as h_prev with the next scan's ego
@@ -65,22 +69,19 @@ def runtime_spec(model: nn.Module) -> dict[str, Any]:
     """
     recurrent = is_recurrent(model)
     window = model.state_kind == "window"
-    spec: dict[str, Any] = {
-        "grid": grid_dict(model.grid),
-        "head_grid": grid_dict(model.head_grid),
-        "n_points": int(model.n_points),
-        "point_dims": int(model.point_dims),
-        "input_scans": 1 if recurrent else int(model.num_scans),
-        "time_lag": int(model.point_dims) == 5,
-        "recurrent": recurrent,
-        "state": "window" if window else ("hidden" if recurrent else "none"),
-    }
-    if recurrent:
-        spec["state_shape"] = list(model.zero_state(1).shape)
-        spec["memory_grid"] = grid_dict(model.memory_grid)
-    if window:
-        spec["window"] = int(model.num_scans)
-    return spec
+    return RuntimeSpec(
+        grid=model.grid,
+        head_grid=model.head_grid,
+        n_points=int(model.n_points),
+        point_dims=int(model.point_dims),
+        input_scans=1 if recurrent else int(model.num_scans),
+        time_lag=int(model.point_dims) == 5,
+        recurrent=recurrent,
+        state="window" if window else ("hidden" if recurrent else "none"),
+        state_shape=[int(n) for n in model.zero_state(1).shape] if recurrent else None,
+        memory_grid=model.memory_grid if recurrent else None,
+        window=int(model.num_scans) if window else None,
+    )
 
 
 def lint_summary(report: Report) -> dict[str, Any]:
@@ -89,26 +90,21 @@ def lint_summary(report: Report) -> dict[str, Any]:
         "target": report.target,
         "verdict": report.verdict,
         "counts": report.counts(),
-        "summary": report.summary,
+        "summary": report.summary.to_dict(),
         "table_version": report.table_version,
         "findings": [{k: f.to_dict()[k] for k in ("rule", "severity", "node", "op_type", "message")}
                      for f in report.findings],
     }
 
 
-def versions() -> dict[str, str]:
+def versions() -> Versions:
     """The versions an export records (tp-plugin, torch, onnx, onnxruntime)."""
     import onnx
+    import onnxruntime
     import torch
 
-    out = {"tp-plugin": __version__, "torch": torch.__version__, "onnx": onnx.__version__}
-    try:
-        import onnxruntime
-
-        out["onnxruntime"] = onnxruntime.__version__
-    except ImportError:  # pragma: no cover - a dependency; only its version is recorded
-        pass
-    return out
+    return Versions.model_validate({"tp-plugin": __version__, "torch": torch.__version__, "onnx": onnx.__version__,
+                                    "onnxruntime": onnxruntime.__version__})
 
 
 def export(
@@ -146,30 +142,28 @@ def export(
         report.raise_for_verdict()  # LintError: the staging folder is removed on the way out
         encoder_report = _renamed(lint(str(staging / ENCODER_FILE), target=ENCODER_TARGET,
                                        allow_gpu_fallback=True), ENCODER_FILE)
-        manifest = {
-            "format": FORMAT,
-            "format_version": FORMAT_VERSION,
-            "model": name,
-            "preset": preset,
-            "config": config,
-            "checkpoint": None if checkpoint is None else {
-                "file": Path(checkpoint).name, "sha256": sha256_file(checkpoint)},
-            "weights": weights,
-            "untrained": init_seed is not None,
-            "init_seed": init_seed,
-            "opset": opset,
-            "target": target,
-            "allow_gpu_fallback": allow_gpu_fallback,
-            "lint": lint_summary(report),
-            "encoder_lint": lint_summary(encoder_report),
-            "files": file_entries(staging),
-            "graphs": {file: spec.to_dict() for file, spec in graphs.items()},
-            "runtime": runtime_spec(model),
-            "package_version": __version__,
-            "versions": versions(),
-            "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        }
-        write_json_atomic(staging / MANIFEST_NAME, manifest)
+        manifest = ExportManifest(
+            model=name,
+            preset=preset,
+            config=config,
+            checkpoint=None if checkpoint is None else CheckpointRef(
+                file=Path(checkpoint).name, sha256=sha256_file(checkpoint)),
+            weights=weights,
+            untrained=init_seed is not None,
+            init_seed=init_seed,
+            opset=opset,
+            target=target,
+            allow_gpu_fallback=allow_gpu_fallback,
+            lint=LintRecord.model_validate(lint_summary(report)),
+            encoder_lint=LintRecord.model_validate(lint_summary(encoder_report)),
+            files=file_entries(staging),
+            graphs={file: GraphIO.model_validate(spec.to_dict()) for file, spec in graphs.items()},
+            runtime=runtime_spec(model),
+            package_version=__version__,
+            versions=versions(),
+            created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        )
+        manifest.write(staging)
         directory = staged.publish()
     return ExportResult(directory, manifest, report, encoder_report, graphs)
 

@@ -1,8 +1,14 @@
-"""The export directory's manifest.json: what was exported, how, the lint verdict, file checksums.
+"""The export directory's manifest.json: one pydantic model, written by the ship gate, read by the runtime.
 
-A shipped directory holds ``encoder.onnx``, ``dense.onnx`` and ``manifest.json``. The manifest is the
-contract between `tp export` and the runtime: the runtime rebuilds its pre- and post-processing
-from the recorded config and refuses a directory whose files do not match their sha256.
+A shipped directory holds ``encoder.onnx``, ``dense.onnx`` and ``manifest.json``. `ExportManifest` is
+the contract between `tp export` and every reader (`StreamingDetector`, `tp run`, the export cache of
+`tp weights`, the demo, parity): unknown keys, missing keys and wrong types are refused
+(``extra="forbid"``, strict types), the grids are `BevGrid` s (`BevGrid.to_json` / `from_json`), and
+the file carries a ``checksum`` of its own, the sha256 of its canonical JSON without that key, so an
+edit of the manifest is caught at load just as an edit of a graph is caught by its sha256.
+
+Folders exported before the checksum (``format_version`` 1) are refused with a message to export
+again: their runtime section was never validated, and a re-export is one command.
 """
 
 from __future__ import annotations
@@ -12,12 +18,30 @@ import json
 import os
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
+
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    NonNegativeInt,
+    PlainSerializer,
+    PlainValidator,
+    PositiveInt,
+    SerializerFunctionWrapHandler,
+    ValidationError,
+    model_serializer,
+    model_validator,
+)
+
+from tp_plugin.data.types import BevGrid
 
 MANIFEST_NAME = "manifest.json"
 FORMAT = "tp-plugin-export"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+"""2: the manifest carries its own checksum and is validated as `ExportManifest` (1: neither)."""
 GRAPH_FILES = ("encoder.onnx", "dense.onnx")
+CHECKSUM_KEY = "checksum"
 
 
 class ManifestError(ValueError):
@@ -33,10 +57,11 @@ def sha256_file(path: str | os.PathLike[str], chunk: int = 1 << 20) -> str:
     return digest.hexdigest()
 
 
-def file_entries(folder: Path, names: tuple[str, ...] = GRAPH_FILES) -> dict[str, dict[str, Any]]:
-    """{name: {"sha256", "bytes"}} for the named files of a folder."""
-    return {name: {"sha256": sha256_file(folder / name), "bytes": (folder / name).stat().st_size}
-            for name in names}
+def canonical_sha256(data: Mapping[str, Any]) -> str:
+    """sha256 of the canonical JSON of `data` without its checksum key (sorted keys, no whitespace)."""
+    body = {k: v for k, v in data.items() if k != CHECKSUM_KEY}
+    text = json.dumps(body, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
 def write_json_atomic(path: Path, data: Mapping[str, Any]) -> None:
@@ -46,8 +71,216 @@ def write_json_atomic(path: Path, data: Mapping[str, Any]) -> None:
     write_text_atomic(path, json.dumps(data, indent=2) + "\n")
 
 
-def read_manifest(folder: str | os.PathLike[str], verify: bool = True) -> dict[str, Any]:
-    """The manifest of an export directory, checked for format, files and (optionally) sha256."""
+# --- the model ------------------------------------------------------------------------------------
+
+def _grid(value: object) -> BevGrid:
+    return value if isinstance(value, BevGrid) else BevGrid.from_json(value)
+
+
+Grid = Annotated[BevGrid, PlainValidator(_grid), PlainSerializer(BevGrid.to_json)]
+"""A BevGrid in the manifest, as {"x_range", "y_range", "z_range", "cell_size"}."""
+Sha256 = Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]
+StateMode = Literal["none", "hidden", "window"]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+
+
+class CheckpointRef(_Strict):
+    """The weights file loaded into the model before export: its name and sha256."""
+
+    file: str
+    sha256: Sha256
+
+
+class FileEntry(_Strict):
+    """One shipped graph file: sha256 and size."""
+
+    sha256: Sha256
+    bytes: NonNegativeInt
+
+
+class TensorIO(_Strict):
+    """Name, static shape and dtype of one graph input or output."""
+
+    name: str
+    shape: list[PositiveInt]
+    dtype: Literal["float32", "bool"]
+
+
+class GraphIO(_Strict):
+    """The I/O of one graph, in the graph's order."""
+
+    inputs: list[TensorIO]
+    outputs: list[TensorIO]
+
+
+class FindingRecord(_Strict):
+    """One lint finding as the manifest records it."""
+
+    rule: str
+    severity: Literal["error", "warning", "info"]
+    node: str
+    op_type: str
+    message: str
+
+
+class LintRecord(_Strict):
+    """One lint run: target, verdict, counts per severity, the linter's summary and every finding."""
+
+    target: str
+    verdict: Literal["pass", "fail"]
+    counts: dict[str, NonNegativeInt]
+    summary: dict[str, Any]
+    table_version: str
+    findings: list[FindingRecord]
+
+
+class Versions(_Strict):
+    """The versions that made the export."""
+
+    tp_plugin: str = Field(alias="tp-plugin")
+    torch: str
+    onnx: str
+    onnxruntime: str
+
+
+class RuntimeSpec(_Strict):
+    """What the streaming runtime needs besides the graphs.
+
+    `state`: "none" (single pass), "hidden" (h_new is fed back as h_prev with the next scan's ego
+    map) or "window" (the last `window` clouds run through the graphs from a zero state every
+    frame). `state_shape` and `memory_grid` exist for recurrent models only, `window` for "window";
+    absent keys are not written. `input_scans` scans are aggregated into one encoder input.
+    """
+
+    grid: Grid
+    head_grid: Grid
+    n_points: PositiveInt
+    point_dims: PositiveInt
+    input_scans: PositiveInt
+    time_lag: bool
+    recurrent: bool
+    state: StateMode
+    state_shape: list[PositiveInt] | None = None
+    memory_grid: Grid | None = None
+    window: PositiveInt | None = None
+
+    @model_validator(mode="after")
+    def _state_fields(self) -> RuntimeSpec:
+        if self.recurrent != (self.state != "none"):
+            raise ValueError(f"recurrent {self.recurrent} does not fit state {self.state!r}")
+        stateful = self.state_shape is not None and self.memory_grid is not None
+        if self.recurrent != stateful or (self.state_shape is None) != (self.memory_grid is None):
+            raise ValueError(f"state {self.state!r} needs state_shape and memory_grid exactly when recurrent")
+        if (self.window is not None) != (self.state == "window"):
+            raise ValueError(f"state {self.state!r}: window is given exactly for state 'window'")
+        return self
+
+    @model_serializer(mode="wrap")
+    def _drop_absent(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        data: dict[str, Any] = handler(self)
+        return {k: v for k, v in data.items()
+                if not (v is None and k in ("state_shape", "memory_grid", "window"))}
+
+
+class ExportManifest(_Strict):
+    """manifest.json of an export directory (docs/export.md lists the keys); `to_json` adds the checksum."""
+
+    format: Literal["tp-plugin-export"] = FORMAT
+    format_version: Literal[2] = FORMAT_VERSION
+    model: str
+    preset: str | None
+    config: dict[str, Any] | None
+    checkpoint: CheckpointRef | None
+    weights: str | None
+    untrained: bool
+    init_seed: int | None
+    opset: PositiveInt
+    target: str
+    allow_gpu_fallback: bool
+    lint: LintRecord
+    encoder_lint: LintRecord
+    files: dict[str, FileEntry]
+    graphs: dict[str, GraphIO]
+    runtime: RuntimeSpec
+    package_version: str
+    versions: Versions
+    created: str
+
+    @model_validator(mode="after")
+    def _consistent(self) -> ExportManifest:
+        for key, entries in (("files", self.files), ("graphs", self.graphs)):
+            if sorted(entries) != sorted(GRAPH_FILES):
+                raise ValueError(f"{key} must list exactly {', '.join(GRAPH_FILES)}, got {sorted(entries)}")
+        if self.untrained != (self.init_seed is not None):
+            raise ValueError(f"untrained {self.untrained} needs init_seed exactly when true, got {self.init_seed}")
+        if self.untrained and (self.checkpoint is not None or self.weights is not None):
+            raise ValueError("untrained weights cannot come with a checkpoint or weights")
+        return self
+
+    @property
+    def checksum(self) -> str:
+        """The checksum `to_json` writes: sha256 of the canonical JSON without the checksum key."""
+        return canonical_sha256(self.model_dump(mode="json", by_alias=True))
+
+    def to_json(self) -> dict[str, Any]:
+        """The JSON object written to manifest.json, its checksum last."""
+        data = self.model_dump(mode="json", by_alias=True)
+        data[CHECKSUM_KEY] = canonical_sha256(data)
+        return data
+
+    @classmethod
+    def from_json(cls, data: object, where: str | os.PathLike[str] = MANIFEST_NAME) -> ExportManifest:
+        """Validate a parsed manifest.json; ManifestError (one line, starting with `where`) if it is not one."""
+        if not isinstance(data, dict) or data.get("format") != FORMAT:
+            raise ManifestError(f"{where}: not a {FORMAT} manifest")
+        version = data.get("format_version")
+        if version == 1:
+            raise ManifestError(f"{where}: format_version 1 (exported before manifests carried a checksum) is "
+                                f"no longer read; export the model again with `tp export`")
+        if version != FORMAT_VERSION:
+            raise ManifestError(f"{where}: format_version {version!r} is not supported "
+                                f"(this tp-plugin reads {FORMAT_VERSION})")
+        try:
+            manifest = cls.model_validate({k: v for k, v in data.items() if k != CHECKSUM_KEY})
+        except ValidationError as exc:
+            raise ManifestError(f"{where}: {validation_problems(exc)}") from None
+        if CHECKSUM_KEY not in data:
+            raise ManifestError(f"{where}: {CHECKSUM_KEY}: missing key")
+        if data[CHECKSUM_KEY] != canonical_sha256(data):
+            raise ManifestError(f"{where}: the manifest was edited after export (its checksum does not match "
+                                f"its content); export the model again")
+        return manifest
+
+    def write(self, folder: str | os.PathLike[str]) -> Path:
+        """Write FOLDER/manifest.json atomically; returns its path."""
+        path = Path(folder) / MANIFEST_NAME
+        write_json_atomic(path, self.to_json())
+        return path
+
+
+def validation_problems(exc: ValidationError, limit: int = 3) -> str:
+    """A pydantic ValidationError on one line: 'dotted.key: problem; ...' (unknown and missing keys named)."""
+    parts = []
+    for err in exc.errors():
+        loc = ".".join(str(p) for p in err["loc"])
+        text = {"extra_forbidden": "unknown key", "missing": "missing key"}.get(
+            err["type"], str(err["msg"]).removeprefix("Value error, "))
+        parts.append((f"{loc}: {text}" if loc else text).replace("\n", " "))
+    more = f" (and {len(parts) - limit} more)" if len(parts) > limit else ""
+    return "; ".join(parts[:limit]) + more
+
+
+def file_entries(folder: Path, names: tuple[str, ...] = GRAPH_FILES) -> dict[str, FileEntry]:
+    """{name: FileEntry(sha256, bytes)} for the named files of a folder."""
+    return {name: FileEntry(sha256=sha256_file(folder / name), bytes=(folder / name).stat().st_size)
+            for name in names}
+
+
+def load_manifest(folder: str | os.PathLike[str], verify: bool = True) -> ExportManifest:
+    """The validated manifest of an export directory: schema, checksum, graph files present and (verify) sha256."""
     folder = Path(folder)
     if not folder.is_dir():
         raise ManifestError(f"{folder}: not a directory (expected the output of `tp export`)")
@@ -55,24 +288,19 @@ def read_manifest(folder: str | os.PathLike[str], verify: bool = True) -> dict[s
     if not path.is_file():
         raise ManifestError(f"{folder}: no {MANIFEST_NAME} (not a `tp export` directory)")
     try:
-        manifest = json.loads(path.read_text(encoding="utf-8"))
+        data = json.loads(path.read_text(encoding="utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ManifestError(f"{path}: not valid JSON ({exc})") from None
-    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
-        raise ManifestError(f"{path}: not a {FORMAT} manifest")
-    if manifest.get("format_version") != FORMAT_VERSION:
-        raise ManifestError(f"{path}: format_version {manifest.get('format_version')!r} is not supported "
-                            f"(this tp-plugin reads {FORMAT_VERSION})")
-    for key in ("model", "config", "files", "graphs", "runtime"):
-        if key not in manifest:
-            raise ManifestError(f"{path}: missing key {key!r}")
-    files = manifest["files"]
+    manifest = ExportManifest.from_json(data, path)
     for name in GRAPH_FILES:
-        if name not in files:
-            raise ManifestError(f"{path}: lists no {name}")
         file = folder / name
         if not file.is_file():
             raise ManifestError(f"{folder}: {name} is missing")
-        if verify and sha256_file(file) != files[name].get("sha256"):
+        if verify and sha256_file(file) != manifest.files[name].sha256:
             raise ManifestError(f"{file}: sha256 does not match the manifest (file changed after export)")
     return manifest
+
+
+def read_manifest(folder: str | os.PathLike[str], verify: bool = True) -> dict[str, Any]:
+    """`load_manifest` as the JSON object on disk (checksum included), for scripts that read keys."""
+    return load_manifest(folder, verify).to_json()

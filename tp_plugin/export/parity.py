@@ -85,10 +85,10 @@ def _torch_dense(model: nn.Module, feeds: Sequence[np.ndarray]) -> tuple[np.ndar
 def random_checks(model: nn.Module, folder: Path, seed: int, threads: int | None) -> list[ParityCheck]:
     """Encoder and dense graphs on fresh random inputs (seed != the export's seed 0)."""
     from tp_plugin.export.graphs import example_inputs
-    from tp_plugin.export.manifest import read_manifest
+    from tp_plugin.export.manifest import load_manifest
     from tp_plugin.runtime.session import GraphSession
 
-    graphs = read_manifest(folder)["graphs"]
+    graphs = load_manifest(folder).graphs
     enc = GraphSession(folder / "encoder.onnx", graphs["encoder.onnx"], threads)
     dense = GraphSession(folder / "dense.onnx", graphs["dense.onnx"], threads)
     (points, mask), dense_args = example_inputs(model, seed=seed)

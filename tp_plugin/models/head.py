@@ -1,6 +1,6 @@
 """Anchor-free detection head (the paper's section 3.3.4): one prediction per cell, 1x1 convs only.
 
-Outputs (CONTRACTS.md, head maps):
+Outputs (the maps `tp_plugin.postprocess.decode` reads and `dense.onnx` returns, docs/export.md):
 - ``cls_logits`` (B, 1 + K, H, W): raw logits, channel 0 background, channel k + 1 = CLASS_NAMES[k].
   Softmax belongs to decode and the loss, not to the network.
 - ``box`` (B, 8, H, W): dx, dy (offset of the centre from the cell centre, m), z (m), l, w, h

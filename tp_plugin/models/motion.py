@@ -5,12 +5,18 @@ current frame``, so the dense graph is the same for all: ``(bev, h_prev, ego_map
 
 - ``conv`` (the paper's method, made able to do its job): a learned gated multi-tap shift, see
   tp_plugin.models.shift_warp. DLA ops only. Trained with the auxiliary occupancy head
-  (tp_plugin.models.aux) during training.
+  (tp_plugin.models.occupancy) during training.
 - ``interpolation``: an exact-geometry bilinear warp (grid_sample). Not DLA (GridSample runs on GPU):
-  the documented GPU-fallback variant. Kept isolated in its own module inside the dense graph.
+  the documented GPU-fallback variant. Kept isolated in its own module inside the dense graph. Its
+  grid is the model's memory grid, which the timepillars model gives it (`BilinearWarp.bind_grid`).
 - ``preprocessing``: no feature warp (identity). Past points are moved into the current frame before
   pillarization instead, so the state is a window of past clouds, not a feature map (see
-  tp_plugin.models.detectors.timepillars).
+  tp_plugin.models.detectors.timepillars); the window is the model's ``num_scans``.
+
+Configs written before these values were derived carry them as keys (interpolation: ``x_range``,
+``y_range``, ``cell_size``; preprocessing: ``num_scans``). `LegacyKeysConfig` still accepts them so
+those configs load, and the timepillars config refuses them unless they equal what it derives
+(`check_legacy_motion`); they are never written back.
 
 The ego map (computed OUTSIDE the graph by `make_ego_map`) has EGO_CHANNELS = 8 channels on the
 memory grid: the relative transform T(t-1 -> t) = inv(T_t) @ T_(t-1) reduced to (r11, r12, r21, r22,
@@ -21,11 +27,13 @@ coordinates x / 50 m and y / 50 m of the current frame.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
 import torch.nn.functional as F
-from pydantic import Field, model_validator
+from pydantic import Field, ModelWrapValidatorHandler, PrivateAttr, model_validator
 from torch import nn
 
 from registry import ConfigModel
@@ -128,18 +136,29 @@ def required_shift_cells(grid: BevGrid, forward_m: float = MAX_FORWARD_M, latera
 class BilinearWarp(nn.Module):
     """Exact-geometry warp: h_cur(q) = bilinear sample of h_prev at R^T (q - t); zeros outside.
 
-    The transform and the cell coordinates are read from the ego map, so no other input is needed.
+    The transform and the cell coordinates are read from the ego map; the grid (the memory grid, to
+    normalise the sample positions) is given here or by the model that holds the warp (`bind_grid`).
     Integer-cell translations are exact. Uses GridSample: not DLA (GPU fallback).
     """
 
     needs_point_window = False
 
-    def __init__(self, channels: int, grid: BevGrid) -> None:
+    def __init__(self, channels: int, grid: BevGrid | None = None) -> None:
         super().__init__()
         self.channels = channels
         self.grid = grid
 
+    def bind_grid(self, grid: BevGrid) -> None:
+        """Work on `grid` (the model's memory grid); ValueError if the warp was made for another grid."""
+        if self.grid is not None and self.grid != grid:
+            raise ValueError(f"the interpolation warp was made for the grid {self.grid}, not the model's memory "
+                             f"grid {grid}")
+        self.grid = grid
+
     def forward(self, h: torch.Tensor, ego_map: torch.Tensor) -> torch.Tensor:
+        if self.grid is None:
+            raise ValueError("BilinearWarp has no grid: give it one, or build it inside a timepillars model, "
+                             "which gives it its memory grid")
         if ego_map.shape[1] != len(EGO_CHANNELS) or ego_map.shape[2:] != h.shape[2:]:
             raise ValueError(f"ego_map must have shape (B, {len(EGO_CHANNELS)}, {h.shape[2]}, {h.shape[3]}), "
                              f"got {tuple(ego_map.shape)}")
@@ -157,12 +176,14 @@ class BilinearWarp(nn.Module):
 
 
 class NoWarp(nn.Module):
-    """Identity: the `preprocessing` variant (points are compensated instead) and the no-warp baseline."""
+    """Identity: the `preprocessing` variant (points are compensated instead) and the no-warp baseline.
 
-    def __init__(self, channels: int, num_scans: int = 3, needs_point_window: bool = True) -> None:
+    The window of clouds is the model's `num_scans`; the warp itself has no scan count.
+    """
+
+    def __init__(self, channels: int, needs_point_window: bool = True) -> None:
         super().__init__()
         self.channels = channels
-        self.num_scans = num_scans
         self.needs_point_window = needs_point_window
 
     def forward(self, h: torch.Tensor, ego_map: torch.Tensor) -> torch.Tensor:
@@ -209,24 +230,80 @@ class ConvMotionConfig(ConfigModel):
         return self
 
 
-class InterpolationMotionConfig(ConfigModel):
-    """Bilinear warp; its geometry is the memory grid (validated against the model's)."""
+class LegacyKeysConfig(ConfigModel):
+    """A config that accepts the keys of `LEGACY`, which earlier versions wrote and which are now derived.
 
-    channels: int = Field(64, ge=1, description="hidden-state channels (= memory.hidden_channels)")
-    x_range: tuple[float, float] = (0.0, 120.0)
-    y_range: tuple[float, float] = (-40.0, 40.0)
-    cell_size: float = Field(0.4, gt=0, description="memory-grid cell (pillar cell x backbone stride)")
+    Validation takes them out before the fields are checked and keeps them in `legacy` (never
+    dumped); the parent config compares them with what it derives and refuses them if they differ
+    (`check_legacy_motion`), so an old config loads exactly when it meant the same model.
+    """
+
+    LEGACY: ClassVar[tuple[str, ...]] = ()
+    _legacy: dict[str, Any] = PrivateAttr(default_factory=dict)
+
+    @model_validator(mode="wrap")
+    @classmethod
+    def _take_legacy_keys(cls, data: Any, handler: ModelWrapValidatorHandler[Any]) -> Any:
+        legacy: dict[str, Any] = {}
+        if isinstance(data, Mapping):
+            data = dict(data)
+            legacy = {key: data.pop(key) for key in cls.LEGACY if key in data}
+        out = handler(data)
+        if legacy:
+            out._legacy = legacy
+        return out
 
     @property
-    def grid(self) -> BevGrid:
-        return BevGrid(self.x_range, self.y_range, (-3.0, 5.0), self.cell_size)
+    def legacy(self) -> dict[str, Any]:
+        """The legacy keys this config was given (empty for a config of this version)."""
+        return dict(self._legacy)
 
 
-class PreprocessingMotionConfig(ConfigModel):
-    """No feature warp; the model re-runs a window of `num_scans` clouds moved into the current frame."""
+class InterpolationMotionConfig(LegacyKeysConfig):
+    """Bilinear warp on the model's memory grid (no geometry of its own)."""
 
+    LEGACY: ClassVar[tuple[str, ...]] = ("x_range", "y_range", "cell_size")
     channels: int = Field(64, ge=1, description="hidden-state channels (= memory.hidden_channels)")
-    num_scans: int = Field(3, ge=1, le=20, description="scans in the window (current + num_scans - 1 past)")
+
+
+class PreprocessingMotionConfig(LegacyKeysConfig):
+    """No feature warp; the model re-runs a window of its `num_scans` clouds moved into the current frame."""
+
+    LEGACY: ClassVar[tuple[str, ...]] = ("num_scans",)
+    channels: int = Field(64, ge=1, description="hidden-state channels (= memory.hidden_channels)")
+
+
+def check_legacy_motion(cfg: ConfigModel, memory_grid: BevGrid, num_scans: int) -> None:
+    """ValueError naming every legacy key of a motion config that contradicts what a timepillars model
+    derives; keys that agree are forgotten, so the config equals one written without them."""
+    problems = _legacy_problems(cfg, memory_grid, num_scans)
+    if problems:
+        raise ValueError("; ".join(problems))
+    if isinstance(cfg, LegacyKeysConfig):
+        cfg._legacy = {}
+
+
+def _legacy_problems(cfg: ConfigModel, memory_grid: BevGrid, num_scans: int) -> list[str]:
+    if not isinstance(cfg, LegacyKeysConfig):
+        return []
+    derived: dict[str, Any] = {"x_range": memory_grid.x_range, "y_range": memory_grid.y_range,
+                               "cell_size": memory_grid.cell_size, "num_scans": num_scans}
+    on_grid = "the interpolation warp works on the memory grid"
+    reasons = {"x_range": on_grid, "y_range": on_grid, "cell_size": on_grid,
+               "num_scans": "the preprocessing window is the model's num_scans"}
+    return [f"motion.{key} ({old!r}) is no longer a setting: {reasons[key]} ({key} {derived[key]!r}); "
+            f"drop motion.{key}" for key, old in cfg.legacy.items() if not _same_numbers(old, derived[key])]
+
+
+def _same_numbers(old: Any, new: Any) -> bool:
+    """Whether `old` (from a JSON config) is the number or the pair of numbers `new`, to 1e-9."""
+    if isinstance(new, tuple):
+        return (isinstance(old, (list, tuple)) and len(old) == len(new)
+                and all(_same_numbers(a, b) for a, b in zip(old, new, strict=True)))
+    if isinstance(new, int) and not isinstance(old, bool) and isinstance(old, int):
+        return old == new
+    return (isinstance(old, (int, float)) and not isinstance(old, bool) and isinstance(new, float)
+            and abs(old - new) <= 1e-9)
 
 
 @MOTION.register("conv", config=ConvMotionConfig,
@@ -238,10 +315,10 @@ def build_conv_motion(cfg: ConvMotionConfig) -> ConvMotion:
 @MOTION.register("interpolation", config=InterpolationMotionConfig,
                  summary="bilinear warp of h by the relative transform (grid_sample: GPU fallback, not DLA)")
 def build_interpolation_motion(cfg: InterpolationMotionConfig) -> BilinearWarp:
-    return BilinearWarp(cfg.channels, cfg.grid)
+    return BilinearWarp(cfg.channels)  # the timepillars model binds its memory grid
 
 
 @MOTION.register("preprocessing", config=PreprocessingMotionConfig,
                  summary="no feature warp: past clouds are moved into the current frame before pillarization")
 def build_preprocessing_motion(cfg: PreprocessingMotionConfig) -> NoWarp:
-    return NoWarp(cfg.channels, cfg.num_scans)
+    return NoWarp(cfg.channels)

@@ -19,9 +19,10 @@ and ``hasattr``:
 ``"hidden"`` (a feature map: TimePillars with conv or interpolation motion; such models also satisfy
 `RecurrentDetector`), or ``"window"`` (TimePillars with motion-compensated input: past clouds).
 
-`check_detector` is called by the MODELS registry when a model is registered (on its builder's
-return annotation, for plugins too) and on every built object, so a plugin that lacks a member is
-refused with the member named, never later with an AttributeError.
+`check_detector_entry` (on a builder's return annotation, for plugins too) and `check_detector` (on
+every built object) are the MODELS registry's checks, installed by tp_plugin.models before any
+model registers, so a plugin that lacks a member is refused with the member named, never later
+with an AttributeError.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ from __future__ import annotations
 import inspect
 import typing
 from collections.abc import Sequence
-from typing import Any, Literal, NamedTuple, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Literal, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 import torch
@@ -38,6 +39,9 @@ from torch import nn
 from tp_plugin.data.types import BevGrid, Frame
 
 from .head import HeadOutput
+
+if TYPE_CHECKING:
+    from registry import Entry
 
 StateKind = Literal["none", "hidden", "window"]
 STATE_KINDS: tuple[str, ...] = typing.get_args(StateKind)
@@ -193,6 +197,16 @@ def check_detector_class(cls: Any, name: str = "") -> None:
         raise DetectorContractError(
             f"model {name!r}: its builder returns {cls.__name__}, which does not implement the tp-plugin detector "
             f"contract: missing {', '.join(missing)} (see tp_plugin.models.protocol.Detector)")
+
+
+def check_detector_entry(entry: Entry) -> None:
+    """The registration-time check on the class a model builder says it returns (if it says)."""
+    try:
+        returned = typing.get_type_hints(entry.builder).get("return")
+    except Exception:  # unresolvable annotations: the built object is checked instead
+        return
+    if isinstance(returned, type):
+        check_detector_class(returned, entry.name)
 
 
 def is_recurrent(model: Any) -> bool:

@@ -23,7 +23,7 @@ What this module does (all Conv 1x1 / depthwise, Relu, Mul, Add, Concat; kernels
    a fixed 1x1 conv (so Mul has equal shapes, no broadcast), a fixed grouped 1x1 conv sums the taps.
 
 The displacement starts at (almost) zero, i.e. no warp, and is learned (in the model, with the
-auxiliary occupancy task of tp_plugin.models.aux), or starts from the exact geometry with
+auxiliary occupancy task of tp_plugin.models.occupancy), or starts from the exact geometry with
 `set_analytic(cell_size)` (what the timepillars presets do). In eager PyTorch the shifts and gates
 run as slices and broadcasts (3-5x faster on CPU, the same numbers); under torch.onnx.export, or
 inside `export_form()`, they run as the conv graph above. Zero features stay zero, so a reset

@@ -160,7 +160,7 @@ def load_weights(model: nn.Module, path: PathLike, *, expected_config: Mapping[s
     check_finite(weights.state, where)
     expected = getattr(target, "config", None) if expected_config is None else expected_config
     if expected is not None and weights.config is not None:
-        diffs = config_diff(json.loads(canonical_json(expected)), weights.config)
+        diffs = config_diff(current_form(json.loads(canonical_json(expected))), current_form(weights.config))
         if diffs:
             raise CheckpointError(f"{where}: model config differs from the checkpoint's (model vs file): "
                                   f"{few(diffs, sep='; ')}")
@@ -217,6 +217,20 @@ def check_finite(state: Mapping[str, torch.Tensor], where: str) -> None:
            if (v.is_floating_point() or v.is_complex()) and not bool(torch.isfinite(v).all())]
     if bad:
         raise CheckpointError(f"{where}: {len(bad)} tensor(s) hold NaN or inf, e.g. {bad[0]}")
+
+
+def current_form(config: Any) -> Any:
+    """A model config as this version resolves it (defaults filled, the keys earlier versions wrote for
+    values now derived dropped once validation found them equal); unchanged where it does not validate."""
+    from registry import RegistryError, to_dict
+    from tp_plugin.registries import MODELS
+
+    if not isinstance(config, dict) or not isinstance(config.get("type"), str):
+        return config
+    try:
+        return to_dict(MODELS.validate(config))
+    except RegistryError:
+        return config
 
 
 def config_diff(model: Any, file: Any, prefix: str = "") -> list[str]:

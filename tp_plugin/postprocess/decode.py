@@ -1,6 +1,6 @@
 """Decode the detection head's maps into Boxes, one per batch item (before NMS).
 
-Head layout (docs: CONTRACTS, head maps): ``cls_logits`` (B, 1 + C, H, W) raw logits with channel 0
+Head layout (docs/export.md, dense.onnx outputs): ``cls_logits`` (B, 1 + C, H, W) raw logits with channel 0
 background and channel k + 1 = CLASS_NAMES[k]; ``box`` (B, 8, H, W) with channels dx, dy, z, l, w,
 h, sin(yaw), cos(yaw). H indexes x and W indexes y on the head grid: cell (i, j) has its centre at
 ``x_min + (i + 0.5) * c, y_min + (j + 0.5) * c`` with c the head cell size (the pillar grid

@@ -29,15 +29,9 @@ import numpy as np
 from tp_plugin.data.transforms import reduce_to_2d, relative_transform
 from tp_plugin.data.types import BevGrid, Boxes, Frame, Scan
 from tp_plugin.export.graphs import DENSE_FILE, ENCODER_FILE
-from tp_plugin.export.manifest import ManifestError, read_manifest
+from tp_plugin.export.manifest import ManifestError, load_manifest
 
 from .breaks import BreakPolicy, pose_problem, sequence_break
-
-STATE_MODES = ("none", "hidden", "window")
-
-
-def grid_from_dict(d: dict[str, Any]) -> BevGrid:
-    return BevGrid(tuple(d["x_range"]), tuple(d["y_range"]), tuple(d["z_range"]), float(d["cell_size"]))
 
 
 def move_points_2d(points: np.ndarray, transform6: np.ndarray) -> np.ndarray:
@@ -85,27 +79,19 @@ class StreamingDetector:
         from tp_plugin.runtime.session import GraphSession
 
         self.directory = Path(directory)
-        self.manifest = read_manifest(self.directory, verify=verify)
-        spec = self.manifest["runtime"]
-        try:
-            self.grid = grid_from_dict(spec["grid"])
-            self.head_grid = grid_from_dict(spec["head_grid"])
-            self.n_points = int(spec["n_points"])
-            self.point_dims = int(spec["point_dims"])
-            self.input_scans = int(spec["input_scans"])
-            self.time_lag = bool(spec["time_lag"])
-            self.mode = str(spec["state"])
-            self.memory_grid = grid_from_dict(spec["memory_grid"]) if self.mode != "none" else None
-            self.window = int(spec["window"]) if self.mode == "window" else 0
-        except (KeyError, TypeError, ValueError) as exc:
-            raise ManifestError(f"{self.directory}: manifest runtime section is incomplete ({exc})") from None
-        if self.mode not in STATE_MODES:
-            raise ManifestError(f"{self.directory}: unknown runtime state mode {self.mode!r}")
-        self.spec = spec
+        self.manifest = load_manifest(self.directory, verify=verify)  # validated: schema, checksum, sha256
+        spec = self.spec = self.manifest.runtime
+        self.grid: BevGrid = spec.grid
+        self.head_grid: BevGrid = spec.head_grid
+        self.n_points, self.point_dims, self.input_scans = spec.n_points, spec.point_dims, spec.input_scans
+        self.time_lag = spec.time_lag
+        self.mode = spec.state
+        self.memory_grid: BevGrid | None = spec.memory_grid
+        self.window = spec.window or 0
         self.breaks = breaks or BreakPolicy()
         self.postprocess = postprocess or PostprocessConfig()
         try:
-            graphs = self.manifest["graphs"]
+            graphs = self.manifest.graphs
             self.encoder = GraphSession(self.directory / ENCODER_FILE, graphs[ENCODER_FILE], threads)
             self.dense = GraphSession(self.directory / DENSE_FILE, graphs[DENSE_FILE], threads)
             if self.encoder.input_shape("points") != (1, self.n_points, self.point_dims):

@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from tp_plugin.export.manifest import GraphIO
 
 DTYPES = {"float32": np.float32, "bool": np.bool_}
 
@@ -13,11 +16,11 @@ DTYPES = {"float32": np.float32, "bool": np.bool_}
 class GraphSession:
     """An onnxruntime session of one graph file, fed and read by name.
 
-    `spec` is the manifest's entry for the graph ({"inputs": [{"name", "shape", "dtype"}], "outputs"}).
+    `spec` is the manifest's entry for the graph (`GraphIO`: inputs and outputs with name, shape, dtype).
     The session's own I/O must match it, and every feed is checked for shape and dtype.
     """
 
-    def __init__(self, path: str | Path, spec: dict[str, Any], threads: int | None = None,
+    def __init__(self, path: str | Path, spec: GraphIO, threads: int | None = None,
                  providers: list[str] | None = None) -> None:
         import onnxruntime as ort
 
@@ -32,8 +35,8 @@ class GraphSession:
                                                 providers=providers or ["CPUExecutionProvider"])
         except Exception as exc:  # onnxruntime's pybind errors (InvalidProtobuf, Fail, ...) share no base class
             raise ValueError(f"{self.path.name}: onnxruntime cannot load it ({str(exc).splitlines()[0]})") from None
-        self.inputs = {t["name"]: (tuple(t["shape"]), t["dtype"]) for t in spec["inputs"]}
-        self.outputs = [t["name"] for t in spec["outputs"]]
+        self.inputs = {t.name: (tuple(t.shape), t.dtype) for t in spec.inputs}
+        self.outputs = [t.name for t in spec.outputs]
         got_in = [i.name for i in self.session.get_inputs()]
         got_out = [o.name for o in self.session.get_outputs()]
         if got_in != list(self.inputs) or got_out != self.outputs:

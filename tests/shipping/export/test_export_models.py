@@ -16,6 +16,7 @@ import onnx
 import pytest
 import torch
 
+from constraints.formats import report_to_text
 from tp_plugin import __version__
 from tp_plugin.export import read_manifest
 from tp_plugin.export.graphs import example_inputs, is_recurrent
@@ -72,7 +73,7 @@ def test_onnxruntime_matches_torch(builtin_model, exported):
     assert {"bev", "cls_logits", "box"} <= outputs
     if is_recurrent(model):
         assert "h_new" in outputs
-    assert report.passed, report.to_text()
+    assert report.passed, report_to_text(report)
     assert report.worst.relative <= 1e-4
 
 

@@ -10,6 +10,7 @@ import torch
 from torch import nn
 
 from constraints import LintError
+from constraints.formats import report_to_text
 from tp_plugin.export import DestinationError, ManifestError, export, read_manifest
 from tp_plugin.export.staging import StagedDir
 from tp_plugin.registries import MODELS, load_builtins
@@ -40,7 +41,7 @@ def test_bad_variant_is_refused_and_nothing_is_written(bad_model, tmp_path):
     assert report.verdict == "fail" and report.model == "dense.onnx"
     deconv = [f for f in report.errors if f.op_type == "ConvTranspose"]
     assert deconv and any("pad" in (f.limit + f.message).lower() for f in deconv)
-    assert "ConvTranspose" in report.to_text()
+    assert "ConvTranspose" in report_to_text(report)
     assert not out.exists() and not out.parent.exists()  # not even the parent it would have created
     assert sorted(tmp_path.iterdir()) == before  # no staging folder left behind
 

@@ -162,19 +162,24 @@ def _bad_dense(folder: Path, manifest: dict) -> None:
     ("tamper", "message"),
     [
         (lambda d, m: m["graphs"]["dense.onnx"]["inputs"][0].update(shape=[1, 2]), "'bev' has shape"),
-        (lambda d, m: m["runtime"].update(n_points=0), "N_t = 0"),
-        (lambda d, m: m["runtime"]["grid"].update(cell_size=-1.0), "bev is"),
+        (lambda d, m: m["runtime"].update(n_points=1024), "N_t = 1024"),
+        (lambda d, m: m["runtime"].update(n_points=0), "runtime.n_points: Input should be greater than 0"),
+        (lambda d, m: m["runtime"]["grid"].update(cell_size=0.4), "bev is"),
+        (lambda d, m: m["runtime"]["grid"].update(cell_size=-1.0), "runtime.grid: cell_size must be > 0"),
         (lambda d, m: m["runtime"]["head_grid"].update(cell_size=0.8), "cls_logits is"),
         (_bad_dense, "onnxruntime cannot load it"),
     ],
 )
 def test_manifest_that_does_not_fit_the_graphs_is_exit_2(tamper, message, exported, tmp_path, capsys):
-    """Edits the sha256 check cannot see (the manifest itself) must not run into a traceback or wrong boxes."""
+    """A manifest that passes its checksum (a buggy writer) but not the schema or the graphs: one line, no traceback."""
+    from tp_plugin.export.manifest import canonical_sha256
+
     _, folder = exported(STREAM_MODEL)
     copy = tmp_path / "copy"
     shutil.copytree(folder, copy)
     manifest = json.loads((copy / "manifest.json").read_text())
     tamper(copy, manifest)
+    manifest["checksum"] = canonical_sha256(manifest)  # a hand edit is refused by the checksum first
     (copy / "manifest.json").write_text(json.dumps(manifest))
     assert main(["run", str(copy), "--data", "synthetic", "--frames", "1"]) == 2
     err = capsys.readouterr().err.strip()

@@ -31,17 +31,17 @@ from tp_plugin.data.transforms import reduce_to_2d, relative_transform, transfor
 from tp_plugin.data.types import BevGrid, Frame
 from tp_plugin.registries import BACKBONES, ENCODERS, HEADS, MEMORY, MODELS, MOTION
 
-from ..aux import AuxOccupancyHead, aux_occupancy_loss, previous_occupancy_target
 from ..backbone import PointPillarsBackbone
 from ..encoder import PillarFeatureEncoder
 from ..head import AnchorFreeHead, HeadOutput
 from ..inputs import scan_points
 from ..memory import ConvGRU
-from ..motion import ConvMotion, NoWarp, check_transform6, identity_transform6, make_ego_map
+from ..motion import BilinearWarp, ConvMotion, NoWarp, check_transform6, identity_transform6, make_ego_map
+from ..occupancy import AuxOccupancyHead, aux_occupancy_loss, previous_occupancy_target
 from ..pillars import SubsampleMode, collate, prepare_points
 from ..protocol import SequenceBatch, StateKind, TrainOutput
 from .common import PillarGeometry, check_encoder_backbone
-from .timepillars_config import PRESETS, TimePillarsConfig, variant_config
+from .timepillars_config import PRESETS, TimePillarsConfig, memory_grid_for, variant_config
 
 Placement = Literal["after_backbone", "before_backbone"]
 __all__ = ["DenseOutput", "PointWindow", "SequenceBatch", "TimePillars", "TimePillarsConfig", "TimePillarsDense",
@@ -131,12 +131,14 @@ class TimePillars(PillarGeometry, nn.Module):
         self.n_points, self.num_scans = n_points, num_scans
         self.subsample: SubsampleMode = subsample
         self.point_dims = 4
+        if isinstance(dense.motion, BilinearWarp):  # the interpolation warp works on the memory grid
+            dense.motion.bind_grid(self.memory_grid)
 
     # -- geometry --------------------------------------------------------------------------------
     @property
     def memory_grid(self) -> BevGrid:
         """The grid of the hidden state and of the ego map."""
-        return self.head_grid if self.dense.placement == "after_backbone" else self.grid
+        return memory_grid_for(self.grid, self.dense.backbone.stride, self.dense.placement)
 
     @property
     def preprocessing(self) -> bool:

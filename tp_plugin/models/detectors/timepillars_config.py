@@ -11,7 +11,7 @@ from tp_plugin.data.types import BevGrid
 from tp_plugin.registries import HEADS, MEMORY, MODELS, MOTION
 
 from ..backbone import output_stride
-from ..motion import MAX_SHIFT_CELLS, required_shift_cells
+from ..motion import MAX_SHIFT_CELLS, check_legacy_motion, required_shift_cells
 from ..shift_warp import dla_chunk_channels
 from .common import (
     LITE_120M_CHANNELS,
@@ -30,8 +30,10 @@ class TimePillarsConfig(PillarDetectorConfig):
     Widths are explicit and checked: memory.hidden_channels == motion.channels; after_backbone:
     head.in_channels == memory.hidden_channels (the memory input is the backbone output projected
     to memory.input_channels by a 1x1 conv); before_backbone: memory.hidden_channels ==
-    backbone.in_channels and head.in_channels == backbone.out_channels. Motion geometry must match
-    the memory grid (interpolation: its grid; conv: its reach covers the ZOD-like motion range).
+    backbone.in_channels and head.in_channels == backbone.out_channels. The memory grid is derived
+    (`memory_grid_for`); the conv motion's reach must cover the ZOD-like motion range on it. The
+    interpolation warp's grid and the preprocessing window are not motion settings (they are the
+    memory grid and `num_scans`); the keys older configs wrote for them are refused unless they agree.
     """
 
     num_scans: int = Field(3, ge=1, le=20, description="scans per training/eval sample; the preprocessing window")
@@ -59,12 +61,8 @@ class TimePillarsConfig(PillarDetectorConfig):
                 raise ValueError(f"head.in_channels ({self.head.in_channels}) must equal the backbone's output "
                                  f"channels ({self.backbone.out_channels}) with the memory before the backbone")
         grid = self.memory_grid
+        check_legacy_motion(self.motion, grid, self.num_scans)
         motion_type = self.motion.type_name
-        if motion_type == "interpolation":
-            g = self.motion.grid
-            if (g.x_range, g.y_range) != (grid.x_range, grid.y_range) or abs(g.cell_size - grid.cell_size) > 1e-9:
-                raise ValueError(f"motion (interpolation) grid must be the memory grid: x_range {grid.x_range}, "
-                                 f"y_range {grid.y_range}, cell_size {grid.cell_size}")
         if motion_type == "conv":
             need = required_shift_cells(grid)
             where = (f"the memory grid of {grid.nx} x {grid.ny} cells (x_range {tuple(grid.x_range)}, y_range "
@@ -85,8 +83,14 @@ class TimePillarsConfig(PillarDetectorConfig):
 
     @property
     def memory_grid(self) -> BevGrid:
-        grid = self.encoder.grid
-        return grid.downsampled(self.backbone.stride) if self.memory_placement == "after_backbone" else grid
+        """The grid of the hidden state (`memory_grid_for` the pillar grid, backbone and placement)."""
+        return memory_grid_for(self.encoder.grid, self.backbone.stride, self.memory_placement)
+
+
+def memory_grid_for(pillar_grid: BevGrid, backbone_stride: int, placement: str) -> BevGrid:
+    """The grid of the hidden state and the ego map, derived here only: the backbone's output grid (the
+    pillar grid downsampled by its output stride) after the backbone, the pillar grid before it."""
+    return pillar_grid.downsampled(backbone_stride) if placement == "after_backbone" else pillar_grid
 
 
 def timepillars_overrides(channels: int, grid: dict, n_points: int, hidden: int | None = None,
@@ -99,8 +103,8 @@ def timepillars_overrides(channels: int, grid: dict, n_points: int, hidden: int 
     h = channels if hidden is None else hidden
     bb = dict(backbone or {})
     stride = output_stride(bb.get("layer_strides", (2, 2, 2)), bb.get("upsample_strides", (1, 2, 4)))
-    memory = BevGrid(tuple(grid["x_range"]), tuple(grid["y_range"]), tuple(grid["z_range"]),
-                     grid["cell_size"] * stride)
+    pillar = BevGrid(tuple(grid["x_range"]), tuple(grid["y_range"]), tuple(grid["z_range"]), grid["cell_size"])
+    memory = memory_grid_for(pillar, stride, "after_backbone")
     return {
         "n_points": n_points,
         **channel_preset(channels, encoder=dict(grid), head={"in_channels": h}, backbone=bb),
@@ -127,8 +131,7 @@ def variant_config(preset: str, motion: str = "conv", placement: str = "after_ba
     cfg["memory_placement"] = placement
     enc, bb = cfg["encoder"], cfg["backbone"]
     pillar = BevGrid(tuple(enc["x_range"]), tuple(enc["y_range"]), tuple(enc["z_range"]), enc["cell_size"])
-    stride = output_stride(bb["layer_strides"], bb["upsample_strides"])
-    mem = pillar.downsampled(stride) if placement == "after_backbone" else pillar
+    mem = memory_grid_for(pillar, output_stride(bb["layer_strides"], bb["upsample_strides"]), placement)
     c = cfg["encoder"]["out_channels"]
     hidden = cfg["memory"]["hidden_channels"] if placement == "after_backbone" else c
     cfg["memory"] = {**cfg["memory"], "hidden_channels": hidden,
@@ -139,9 +142,8 @@ def variant_config(preset: str, motion: str = "conv", placement: str = "after_ba
         shift = required_shift_cells(mem)
         cfg["motion"] = {"type": "conv", "channels": hidden, "max_shift_cells": shift, "init_cell_size": mem.cell_size,
                          "chunk_channels": dla_chunk_channels(hidden, mem.ny, shift)}
-    elif motion == "interpolation":
-        cfg["motion"] = {"type": "interpolation", "channels": hidden, "x_range": list(mem.x_range),
-                         "y_range": list(mem.y_range), "cell_size": mem.cell_size}
+    elif motion == "interpolation":  # on the memory grid, which the model gives the warp
+        cfg["motion"] = {"type": "interpolation", "channels": hidden}
     elif motion == "preprocessing":
         cfg["motion"] = {"type": "preprocessing", "channels": hidden}
     else:

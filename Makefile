@@ -9,7 +9,7 @@ TORCH ?= torch==2.13.0
 TORCH_INDEX ?=
 TORCH_SPEC := $(TORCH)$(if $(TORCH_INDEX), --index-url $(TORCH_INDEX))
 
-.PHONY: setup demo test lint clean FORCE
+.PHONY: setup demo test lint typecheck clean FORCE
 
 # The torch requirement the venv was set up with: rewritten only when TORCH or TORCH_INDEX change,
 # so that `make setup TORCH=...` on an existing venv installs that torch.
@@ -32,7 +32,12 @@ demo: setup
 lint: setup
 	$(VENV)/bin/ruff check .
 
-test: setup lint
+# mypy at its default strictness over registry/, constraints/ and tp_plugin/ ([tool.mypy] in pyproject.toml)
+typecheck: setup
+	$(PY) -m mypy
+
+# ruff, then mypy, then the whole suite
+test: setup lint typecheck
 	$(PY) -m pytest
 
 clean:

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 from constraints.facts import resize_scales
-from constraints.graph import GraphIndex
+from constraints.graph import GraphIndex, known_dims
 from constraints.schema import CHECKS
 from constraints.targets import Limit
 
@@ -194,9 +194,9 @@ def _cbuf(p: dict[str, Any], index: GraphIndex, i: int, facts: dict[str, Any]) -
 
 def _softmax_length(p: dict[str, Any], index: GraphIndex, i: int, facts: dict[str, Any]) -> Outcome:
     node = index.nodes[i]
-    shape = index.tensor(node.input[0]).shape if node.input else None
+    shape = known_dims(index.tensor(node.input[0]).shape if node.input else None)
     letter = facts.get("axis")
-    if shape is None or letter is None or not all(isinstance(d, int) for d in shape):
+    if shape is None or letter is None:
         return _unknown("softmax axis length")
     rank = len(shape)
     pos = {"W": rank - 1, "H": rank - 2, "C": rank - 3}.get(letter)
@@ -234,9 +234,10 @@ def _resize_modes(p: dict[str, Any], index: GraphIndex, i: int, facts: dict[str,
     mode, ctm, nearest = facts.get("mode"), facts.get("coordinate_transformation_mode"), facts.get("nearest_mode")
     if ctm == "pytorch_half_pixel":
         out = index.tensor(index.nodes[i].output[0]).shape
-        if out is None or not all(isinstance(d, int) for d in out[2:]):
+        resized = known_dims(out[2:]) if out is not None else None
+        if resized is None:
             return _unknown("resize output shape")
-        if all(d > 1 for d in out[2:]):
+        if all(d > 1 for d in resized):
             ctm = "half_pixel"  # identical to half_pixel when every resized length is > 1 (ONNX spec)
     for allowed in p["allowed"]:
         if allowed[0] == mode and allowed[1] == ctm and (allowed[2] is None or allowed[2] == nearest):

@@ -12,6 +12,7 @@ import os
 import sys
 import tempfile
 from collections.abc import Sequence
+from typing import NoReturn
 
 PROG = "tp-lint"
 EXIT_PASS, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
@@ -22,7 +23,7 @@ class _UsageError(Exception):
 
 
 class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # one line instead of usage + error, still exit 2
+    def error(self, message: str) -> NoReturn:  # one line instead of usage + error, still exit 2
         raise _UsageError(message)
 
 

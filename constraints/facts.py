@@ -11,6 +11,8 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING, Any
 
+from constraints.graph import known_dims
+
 if TYPE_CHECKING:
     from onnx import NodeProto
 
@@ -150,8 +152,9 @@ def _conv_facts(index: GraphIndex, node: NodeProto, attrs: dict[str, Any]) -> di
     x = index.tensor(node.input[0]).shape if node.input else None
     w = index.tensor(node.input[1]).shape if len(node.input) > 1 else None
     kernel = _ints(attrs.get("kernel_shape"))
-    if kernel is None and w is not None and len(w) > 2 and all(isinstance(d, int) for d in w[2:]):
-        kernel = list(w[2:])
+    w_kernel = known_dims(w[2:]) if w is not None and len(w) > 2 else None
+    if kernel is None and w_kernel is not None:
+        kernel = list(w_kernel)
     if kernel is not None:
         sd: int | None = len(kernel)
     elif w is not None:

@@ -9,6 +9,7 @@ tensor, and any deterministic node whose inputs are all constant) and which node
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -26,6 +27,14 @@ NON_FOLDABLE = frozenset({
     "Bernoulli", "If", "Loop", "Scan",
 })
 SMALL_CONSTANT = 4096  # elements; larger constants are never decoded to numpy
+
+
+def known_dims(dims: Sequence[Dim] | None) -> tuple[int, ...] | None:
+    """`dims` as numbers when every one is known (an int), else None."""
+    if dims is None:
+        return None
+    ints = tuple(d for d in dims if isinstance(d, int))
+    return ints if len(ints) == len(dims) else None
 
 
 @dataclass
@@ -99,10 +108,10 @@ class GraphIndex:
                 if inp:
                     consumers.setdefault(inp, []).append(i)
             if node.op_type == "Constant" and node.domain in DEFAULT_DOMAINS and node.output:
-                tensor = _constant_tensor(node)
-                if tensor is not None:
-                    constant_protos[node.output[0]] = tensor
-                    info.setdefault(node.output[0], TensorInfo(int(tensor.data_type), tuple(tensor.dims)))
+                held = _constant_tensor(node)
+                if held is not None:
+                    constant_protos[node.output[0]] = held
+                    info.setdefault(node.output[0], TensorInfo(int(held.data_type), tuple(held.dims)))
         graph_inputs = [vi.name for vi in graph.input if vi.name not in initializers]
         known = set(initializers) | {vi.name for vi in graph.input} | set(producer)
         undefined = [(i, t) for i, n in enumerate(nodes) for t in n.input if t and t not in known]

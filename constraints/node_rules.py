@@ -8,12 +8,13 @@ policy families), and for DLA-capable ops every limit of the table plus the devi
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypedDict
 
 from constraints.checks import evaluate, fmt
 from constraints.facts import COMPARE_OPS, node_facts
-from constraints.graph import DEFAULT_DOMAINS, GraphIndex
+from constraints.graph import DEFAULT_DOMAINS, GraphIndex, known_dims
 from constraints.report import Finding, Severity
 from constraints.targets import OpSupport, Target
 
@@ -156,6 +157,15 @@ def _place(emit: _Emitter, i: int, entry: OpSupport, target: Target) -> str:
     return ("dla" if on_device else "gpu") if target.is_dla else "gpu"
 
 
+class _LimitDetails(TypedDict):
+    """The keyword arguments of `_Emitter.add` that a failed limit fills."""
+
+    hint: str
+    limit: str
+    actual: str
+    sources: tuple[str, ...]
+
+
 def _limits(emit: _Emitter, i: int, entry: OpSupport, target: Target, parser_only: bool) -> bool:
     """Evaluate the op's limits; False when a hard device limit fails (the node leaves the DLA)."""
     if not entry.limits:
@@ -174,7 +184,7 @@ def _limits(emit: _Emitter, i: int, entry: OpSupport, target: Target, parser_onl
             continue
         hint = limit.hint or entry.hint
         message = f"{node.op_type} {outcome.message}" + (f" ({limit.note})" if limit.note else "")
-        kw = {"hint": hint, "limit": outcome.limit, "actual": outcome.actual, "sources": limit.sources}
+        kw: _LimitDetails = {"hint": hint, "limit": outcome.limit, "actual": outcome.actual, "sources": limit.sources}
         if limit.soft:
             emit.add(i, limit.rule, "warning", message, **kw)
         elif limit.parser or not target.is_dla:
@@ -218,19 +228,18 @@ def _device_limits(emit: _Emitter, i: int, target: Target) -> bool:
         shape = info.shape
         if shape is None:
             continue
-        if not info.static:
+        dims = known_dims(shape) if info.static else None
+        if dims is None:
             fail("SHP001", f"{node.op_type} tensor '{name}' has dynamic shape {fmt(list(shape))}",
                  limit="static shape", actual=fmt(list(shape)), hint="fix every dimension at export time",
                  sources=target.limit_sources("static_shapes"))
             continue
-        batch = 1
-        for d in shape[:-3]:
-            batch *= d
+        batch = math.prod(dims[:-3])
         if max_batch and batch > max_batch:
             fail("SHP003", f"{node.op_type} tensor '{name}' has DLA batch {batch}", limit=f"batch <= {max_batch}",
                  actual=str(batch), hint="lower the batch (product of the dims before C, H, W)",
                  sources=target.limit_sources("max_batch"))
-        big = [d for d in shape[-3:] if max_dim and d > max_dim]
+        big = [d for d in dims[-3:] if max_dim and d > max_dim]
         if big:
             fail("SHP004", f"{node.op_type} tensor '{name}' has a dimension of {big[0]}",
                  limit=f"non-batch dims <= {max_dim}", actual=fmt(list(shape)), hint="split the map into tiles",

@@ -10,9 +10,10 @@ split; TensorRT may merge differently, so the count is an estimate.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
-from constraints.graph import GraphIndex
+from constraints.graph import GraphIndex, known_dims
 from constraints.report import PartitionSummary, Subgraph
 
 
@@ -41,11 +42,11 @@ class Partition:
 def _batch(index: GraphIndex, i: int) -> int | None:
     for name in index.nodes[i].output:
         shape = index.tensor(name).shape if name else None
-        if shape is not None and len(shape) >= 3 and all(isinstance(d, int) for d in shape[:-3]):
-            batch = 1
-            for d in shape[:-3]:
-                batch *= d
-            return batch
+        if shape is None or len(shape) < 3:
+            continue
+        lead = known_dims(shape[:-3])
+        if lead is not None:
+            return math.prod(lead)
     return None
 
 
@@ -84,8 +85,8 @@ def estimate_partition(index: GraphIndex, placement: list[str]) -> Partition:
     for k, members in enumerate(subgraphs):
         for m in members:
             side[m] = f"dla{k}"
-    for i, p in enumerate(placement):
-        if p == "gpu" or (p == "passthrough" and i not in side):
+    for i, where in enumerate(placement):
+        if where == "gpu" or (where == "passthrough" and i not in side):
             side[i] = "gpu"
     crossings: set[tuple[str, str]] = set()
     for i, node in enumerate(index.nodes):

@@ -130,7 +130,7 @@ class LintSummary(_Frozen):
 
 def counts_of(findings: tuple[Finding, ...] | list[Finding]) -> dict[str, int]:
     """Number of findings per severity."""
-    out = {s: 0 for s in SEVERITIES}
+    out: dict[str, int] = {s: 0 for s in SEVERITIES}
     for finding in findings:
         out[finding.severity] += 1
     return out

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeGuard
 
 from constraints.catalog import RULES
 from constraints.facts import FACT_KINDS, FACT_NAMES, facts_for
@@ -90,7 +90,7 @@ def _is_int(v: Any) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
 
 
-def _is_number(v: Any) -> bool:
+def _is_number(v: Any) -> TypeGuard[float]:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
@@ -148,7 +148,7 @@ def limit_problems(raw: dict[str, Any], op: str, where: str) -> list[str]:
             close = suggest(str(value), allowed)
             problems.append(f"{where}.{key}: {value!r} must be one of {', '.join(allowed)}{close}")
     spec = CHECKS.get(check) if isinstance(check, str) else None
-    if spec is None:
+    if not isinstance(check, str) or spec is None:
         problems.append(f"{where}.check: unknown check {check!r}{suggest(str(check), CHECKS)} "
                         f"(known: {', '.join(CHECKS)})")
         return problems

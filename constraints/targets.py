@@ -14,7 +14,7 @@ import os
 from dataclasses import dataclass, field
 from functools import lru_cache
 from importlib import resources
-from typing import Any, Literal
+from typing import Any, Literal, TypeGuard
 
 from constraints.errors import TargetError
 from constraints.schema import CHECKS, META_KEYS, known_op, limit_problems
@@ -22,7 +22,8 @@ from registry.errors import suggest
 
 Status = Literal["native", "unverified", "gpu", "unsupported", "folded", "passthrough"]
 STATUSES: tuple[str, ...] = ("native", "unverified", "gpu", "unsupported", "folded", "passthrough")
-DEVICES = ("dla", "gpu")
+Device = Literal["dla", "gpu"]
+DEVICES: tuple[Device, ...] = ("dla", "gpu")
 FAMILIES = ("attention", "recurrent", "scatter", "sparse", "control-flow")
 __all__ = ["CHECKS", "DEFAULT_TARGET", "Limit", "OpSupport", "Target", "list_targets", "load_target", "parse_table"]
 
@@ -76,7 +77,7 @@ class Target:
 
     name: str
     title: str
-    device: str
+    device: Device
     table_version: str
     trt_versions: str
     opset_min: int
@@ -162,9 +163,13 @@ def parse_table(data: Any, path: str = "<table>") -> Target:
     if not isinstance(sources, dict) or not sources:
         problems.append("sources: must be a non-empty object of citation tags")
         sources = {}
-    device = data.get("device")
-    if device not in DEVICES:
-        problems.append(f"device: {device!r} must be one of {', '.join(DEVICES)}{suggest(str(device), DEVICES)}")
+    device: Device = "dla"
+    raw_device = data.get("device")
+    if _is_device(raw_device):
+        device = raw_device
+    else:
+        problems.append(f"device: {raw_device!r} must be one of {', '.join(DEVICES)}"
+                        f"{suggest(str(raw_device), DEVICES)}")
 
     def tags(value: Any, where: str, required: bool = True) -> tuple[str, ...]:
         if value is None and not required:
@@ -208,7 +213,7 @@ def parse_table(data: Any, path: str = "<table>") -> Target:
     if problems:
         raise TargetError(f"{path}: invalid support table: " + "; ".join(problems))
     return Target(
-        name=str(data.get("target", "")), title=str(data.get("title", "")), device=str(device),
+        name=str(data.get("target", "")), title=str(data.get("title", "")), device=device,
         table_version=str(data.get("table_version", "")), trt_versions=str(data.get("trt_versions", "")),
         opset_min=opset_min, opset_max=opset_max, opset_sources=opset_sources, limits=dict(limits),
         sources=dict(sources), parser_ops=frozenset(parser_ops), parser_sources=parser_sources,
@@ -251,17 +256,27 @@ def _target_limit(key: str, entry: Any, tags: Any, problems: list[str]) -> None:
                     problems.append(f"{where}.{value_key}: unknown type {name!r}{suggest(str(name), DTYPES)}")
 
 
+def _is_status(value: Any) -> TypeGuard[Status]:
+    return value in STATUSES
+
+
+def _is_device(value: Any) -> TypeGuard[Device]:
+    return value in DEVICES
+
+
 def _parse_op(name: str, entry: Any, where: str, tags: Any, problems: list[str]) -> OpSupport:
     """One op entry (`name` '' for the table's default entry, which applies to unlisted ops)."""
     if not isinstance(entry, dict):
         problems.append(f"{where}: must be an object")
         return OpSupport(name, "", "unsupported", ())
     _unknown_keys(entry, _OP_KEYS, where, problems)
-    status = entry.get("status")
-    if status not in STATUSES:
-        problems.append(f"{where}.status: {status!r} must be one of {', '.join(STATUSES)}"
-                        f"{suggest(str(status), STATUSES)}")
-        status = "unsupported"
+    status: Status = "unsupported"
+    raw_status = entry.get("status")
+    if _is_status(raw_status):
+        status = raw_status
+    else:
+        problems.append(f"{where}.status: {raw_status!r} must be one of {', '.join(STATUSES)}"
+                        f"{suggest(str(raw_status), STATUSES)}")
     family = entry.get("family", "")
     if family and family not in FAMILIES:
         problems.append(f"{where}.family: {family!r} must be one of {', '.join(FAMILIES)}"

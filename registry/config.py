@@ -88,10 +88,15 @@ def _contains(value: Any, hit: Callable[[Any], bool]) -> bool:
 
 
 class _ComponentMarker:
-    """Metadata on a field whose value is the config of a component from another registry."""
+    """Metadata on a field whose value is the config of a component from another registry.
 
-    def __init__(self, registry: Registry) -> None:
+    `config_type` is the class (or union) the field is annotated with for type checkers; it is
+    documentation only: the registry validates the value and may return any config it has registered.
+    """
+
+    def __init__(self, registry: Registry, config_type: Any = ConfigModel) -> None:
         self.registry = registry
+        self.config_type = config_type
 
     def validate(self, value: Any) -> Any:
         try:
@@ -100,20 +105,40 @@ class _ComponentMarker:
             raise ValueError(str(exc)) from None
 
 
-class Component:
-    """`Component[BACKBONES]` annotates a field holding a nested component config built by BACKBONES."""
+if TYPE_CHECKING:
+    # To a type checker `Component[Config, REGISTRY]` is `Annotated[Config, REGISTRY]`, i.e. `Config`:
+    # the field's value is seen as the config class its registry builds.
+    from typing import Annotated as Component
+else:
+    class Component:
+        """`Component[BackboneConfig, BACKBONES]` annotates a field holding a nested component config
+        that the registry BACKBONES validates (its `type` key names the entry).
 
-    def __class_getitem__(cls, registry: Registry) -> Any:
-        marker = _ComponentMarker(registry)
-        schema = {
-            "type": "object",
-            "description": f"a {registry.kind} component config: {{'type': <name>, ...}}",
-            "properties": {"type": {"type": "string"}},
-            "required": ["type"],
-        }
-        return Annotated[
-            SerializeAsAny[ConfigModel], BeforeValidator(marker.validate), WithJsonSchema(schema), marker
-        ]
+        The first argument is what the code expects of the value, for type checkers: the config class of
+        the registry's entries, or a base class or union of them when several can appear. At run time it
+        is not checked: the registry validates the nested dict and returns its entry's config class. The
+        default of such a field is a config dict, given as ``Field(default={...}, validate_default=True)``
+        (the default is validated by the registry, so it is not type-checked against the config class).
+        `Component[BACKBONES]` (no config class) is still accepted at run time and means a `ConfigModel`.
+        """
+
+        def __class_getitem__(cls, params: Any) -> Any:
+            if isinstance(params, tuple):
+                if len(params) != 2:
+                    raise TypeError(f"Component[ConfigClass, REGISTRY] takes two arguments, got {len(params)}")
+                config_type, registry = params
+            else:
+                config_type, registry = ConfigModel, params
+            marker = _ComponentMarker(registry, config_type)
+            schema = {
+                "type": "object",
+                "description": f"a {registry.kind} component config: {{'type': <name>, ...}}",
+                "properties": {"type": {"type": "string"}},
+                "required": ["type"],
+            }
+            return Annotated[
+                SerializeAsAny[ConfigModel], BeforeValidator(marker.validate), WithJsonSchema(schema), marker
+            ]
 
 
 def component_fields(model: type[BaseModel]) -> dict[str, Registry]:
@@ -177,6 +202,7 @@ def validate_entry_config(
                 issues.append(("", str(exc)))
                 values.pop(field)
     nested_failed = bool(issues)
+    instance: ConfigModel | None = None
     try:
         instance = model.model_validate(values)
     except ValidationError as exc:
@@ -184,8 +210,7 @@ def validate_entry_config(
         if nested_failed:  # cross-field checks would only see the defaults that replaced the bad part
             found = [(p, m) for p, m in found if p != path]
         issues.extend(found)
-        instance = None
-    if issues:
+    if issues or instance is None:  # a failed validation always left an issue
         raise ConfigError(issues)
     instance._type = type_name
     return instance

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import builtins
 import contextlib
 import copy
 import fnmatch
@@ -187,8 +188,7 @@ class Registry:
         self.load_builtins()
         if name in self._entries:
             return self._entries[name]
-        plugin = self._plugins.info(name) if self._plugins is not None else None
-        if plugin is not None:
+        if self._plugins is not None and self._plugins.info(name) is not None:
             return self._plugins.load(name, self._entry_from_plugin)
         raise UnknownEntryError(self.kind, name, self.list(), path)
 
@@ -206,7 +206,7 @@ class Registry:
             self._check_entry(entry)  # an exception here is reported as the plugin's load error
         return entry
 
-    def plugins(self) -> list[PluginInfo]:
+    def plugins(self) -> builtins.list[PluginInfo]:  # `list` in this class body is the method above
         """What the entry-point group offers, with load errors and clashes, without importing anything new."""
         if self._plugins is None:
             return []
@@ -271,17 +271,19 @@ class Registry:
         A ValueError the builder raises becomes a ConfigError naming the entry.
         """
         validated = self.validate(cfg)
+        type_name = validated.type_name
+        assert type_name is not None  # for mypy: validate() returns configs tagged with their entry
         try:
-            obj = self.get(validated.type_name).builder(validated)
+            obj = self.get(type_name).builder(validated)
         except RegistryError:
             raise
         except ValueError as exc:  # a constructor refusing a value the config model let through
-            raise ConfigError([(self.kind, f"{validated.type_name} cannot be built: {exc}")]) from exc
+            raise ConfigError([(self.kind, f"{type_name} cannot be built: {exc}")]) from exc
         if self._check_built is not None:
             try:
-                self._check_built(obj, validated.type_name)
+                self._check_built(obj, type_name)
             except Exception as exc:  # the contract's own message names the missing member
-                raise ContractError(f"{self.kind} {validated.type_name!r} is refused: {exc}") from None
+                raise ContractError(f"{self.kind} {type_name!r} is refused: {exc}") from None
         with contextlib.suppress(AttributeError):  # objects that refuse attributes keep no config
             obj.config = to_dict(validated)
         return obj

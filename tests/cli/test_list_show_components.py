@@ -94,7 +94,7 @@ def test_schema_of_a_component_with_its_own_definitions(capsys: pytest.CaptureFi
         beam: Beam = Beam()
 
     class RigCfg(ConfigModel):
-        sensor: Component[inner] = {"type": "lidar"}
+        sensor: Component[LidarCfg, inner] = {"type": "lidar"}
 
     inner.register("lidar", config=LidarCfg)(lambda cfg: cfg)
     outer = Registry("rig")

@@ -41,7 +41,7 @@ def regs():
         cell_size: float = Field(0.2, gt=0)
 
     class DetConfig(ConfigModel):
-        backbone: Component[backbones] = {"type": "second"}
+        backbone: Component[BackboneConfig, backbones] = Field(default={"type": "second"}, validate_default=True)
         grid: GridConfig = GridConfig()
         num_points: int = 1000
 

@@ -121,7 +121,7 @@ def run(args: argparse.Namespace) -> int:
     _check_out(out)
     from .weights_cmd import resolve
 
-    entries = [resolve(args.weights, "timepillars"), resolve(BASELINE, "pointpillars")]  # before any work
+    entries = (resolve(args.weights, "timepillars"), resolve(BASELINE, "pointpillars"))  # before any work
     for entry in entries:
         if not isinstance(entry.train_config.get("val_data"), dict):
             raise CLIError(f"weights {entry.name!r}: their index entry has no train_config.val_data to draw "

@@ -111,8 +111,8 @@ def check_exported_from(directory: str | os.PathLike[str], entry: Any) -> None:
         raise CLIError(str(exc)) from None
     sha = exported_sha256(manifest)
     if sha != entry.sha256:
-        source = "no checkpoint" if sha is None else \
-            f"checkpoint {manifest.checkpoint.file} (sha256 {str(sha)[:12]})"
+        checkpoint = manifest.checkpoint  # None exactly when sha is None
+        source = "no checkpoint" if checkpoint is None else f"checkpoint {checkpoint.file} (sha256 {str(sha)[:12]})"
         raise CLIError(f"{directory} was exported from {source}, not from weights {entry.name!r} "
                        f"(sha256 {entry.sha256[:12]}); omit DIR to run the weights themselves")
 

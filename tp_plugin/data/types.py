@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 CLASS_NAMES: tuple[str, ...] = ("Vehicle", "VulnerableVehicle", "Pedestrian")
 """Evaluated classes; class id i means CLASS_NAMES[i]. Head channel 0 is background, channel i+1 is class i."""
@@ -59,7 +60,7 @@ class Scan:
             raise ValueError(f"Scan.pose must have shape (4, 4), got {self.pose.shape}")
 
 
-@dataclass
+@dataclass(init=False)  # the __init__ below fills `ignore` and `track_id` when they are not given
 class Boxes:
     """M 3D boxes in one frame. `score` is set for predictions, None for ground truth."""
 
@@ -67,26 +68,23 @@ class Boxes:
     size: np.ndarray  # (M, 3) float64: length (along heading), width, height
     yaw: np.ndarray  # (M,) float64
     label: np.ndarray  # (M,) int64 class id into CLASS_NAMES
-    ignore: np.ndarray | None = None  # (M,) bool
-    track_id: np.ndarray | None = None  # (M,) int64, -1 when unknown
-    score: np.ndarray | None = None  # (M,) float64, predictions only
+    ignore: np.ndarray  # (M,) bool, all False when not given
+    track_id: np.ndarray  # (M,) int64, -1 when unknown (all -1 when not given)
+    score: np.ndarray | None  # (M,) float64, predictions only
 
-    def __post_init__(self) -> None:
-        self.center = np.asarray(self.center, dtype=np.float64).reshape(-1, 3)
+    def __init__(self, center: ArrayLike, size: ArrayLike, yaw: ArrayLike, label: ArrayLike,
+                 ignore: ArrayLike | None = None, track_id: ArrayLike | None = None,
+                 score: ArrayLike | None = None) -> None:
+        self.center = np.asarray(center, dtype=np.float64).reshape(-1, 3)
         m = len(self.center)
-        self.size = np.asarray(self.size, dtype=np.float64).reshape(m, 3)
-        self.yaw = np.asarray(self.yaw, dtype=np.float64).reshape(m)
-        self.label = np.asarray(self.label, dtype=np.int64).reshape(m)
-        self.ignore = (
-            np.zeros(m, dtype=bool) if self.ignore is None else np.asarray(self.ignore, bool).reshape(m)
-        )
+        self.size = np.asarray(size, dtype=np.float64).reshape(m, 3)
+        self.yaw = np.asarray(yaw, dtype=np.float64).reshape(m)
+        self.label = np.asarray(label, dtype=np.int64).reshape(m)
+        self.ignore = np.zeros(m, dtype=bool) if ignore is None else np.asarray(ignore, bool).reshape(m)
         self.track_id = (
-            np.full(m, -1, dtype=np.int64)
-            if self.track_id is None
-            else np.asarray(self.track_id, np.int64).reshape(m)
+            np.full(m, -1, dtype=np.int64) if track_id is None else np.asarray(track_id, np.int64).reshape(m)
         )
-        if self.score is not None:
-            self.score = np.asarray(self.score, dtype=np.float64).reshape(m)
+        self.score = None if score is None else np.asarray(score, dtype=np.float64).reshape(m)
 
     def __len__(self) -> int:
         return len(self.center)

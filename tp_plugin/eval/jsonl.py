@@ -69,7 +69,8 @@ def write_boxes_jsonl(path: str | os.PathLike[str], frames: Mapping[str, Boxes])
     A frame with zero boxes is written as a frame-only line, so it reads back as an empty frame.
     Returns the number of boxes written (frame-only lines are not counted).
     """
-    lines, count = [], 0
+    lines: list[str] = []
+    count = 0
     for frame, boxes in frames.items():
         records = frame_records(str(frame), boxes) or [{"frame": str(frame)}]
         lines.extend(json.dumps(record) for record in records)

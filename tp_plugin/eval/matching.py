@@ -13,31 +13,45 @@ counting neither as true nor as false positive.
 from __future__ import annotations
 
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
+from typing import TypeVar
 
 import numpy as np
 
 N_RECALL_POINTS = 101
 
 
+_Boxes = TypeVar("_Boxes", bound="ClassBoxes")
+
+
 @dataclass(frozen=True)
 class ClassBoxes:
-    """Flat boxes of one class over all frames; frame is an integer frame index."""
+    """Flat boxes of one class over all frames; frame is an integer frame index.
+
+    Ground truth is a `GtClassBoxes` (with ignore flags), predictions a `PredClassBoxes` (with scores).
+    """
 
     frame: np.ndarray  # (N,) int64
     center: np.ndarray  # (N, 3)
     size: np.ndarray  # (N, 3)
     yaw: np.ndarray  # (N,)
-    score: np.ndarray | None = None  # (N,) predictions
-    ignore: np.ndarray | None = None  # (N,) bool, ground truth
 
     def __len__(self) -> int:
         return len(self.frame)
 
-    def subset(self, mask: np.ndarray) -> ClassBoxes:
-        return ClassBoxes(self.frame[mask], self.center[mask], self.size[mask], self.yaw[mask],
-                          None if self.score is None else self.score[mask],
-                          None if self.ignore is None else self.ignore[mask])
+    def subset(self: _Boxes, mask: np.ndarray) -> _Boxes:
+        """The boxes picked by a boolean mask or an index array (every per-box array is indexed)."""
+        return replace(self, **{f.name: getattr(self, f.name)[mask] for f in fields(self)})
+
+
+@dataclass(frozen=True)
+class GtClassBoxes(ClassBoxes):
+    ignore: np.ndarray  # (N,) bool
+
+
+@dataclass(frozen=True)
+class PredClassBoxes(ClassBoxes):
+    score: np.ndarray  # (N,)
 
 
 @dataclass(frozen=True)
@@ -81,12 +95,12 @@ def aligned_iou(size_a: np.ndarray, size_b: np.ndarray) -> np.ndarray:
     return inter / union
 
 
-def accumulate(gt: ClassBoxes, pred: ClassBoxes, dist_th: float) -> Curves:
+def accumulate(gt: GtClassBoxes, pred: PredClassBoxes, dist_th: float) -> Curves:
     """Match one class at one distance threshold and build its 101-point curves."""
     return accumulate_thresholds(gt, pred, (dist_th,))[0]
 
 
-def accumulate_thresholds(gt: ClassBoxes, pred: ClassBoxes, dist_ths: tuple[float, ...]) -> list[Curves]:
+def accumulate_thresholds(gt: GtClassBoxes, pred: PredClassBoxes, dist_ths: tuple[float, ...]) -> list[Curves]:
     """accumulate() at several thresholds, sharing one vectorised matching pass."""
     npos = int((~gt.ignore).sum())
     if npos == 0:
@@ -101,7 +115,7 @@ def accumulate_thresholds(gt: ClassBoxes, pred: ClassBoxes, dist_ths: tuple[floa
     return curves
 
 
-def _curves(gt: ClassBoxes, pred: ClassBoxes, order: np.ndarray, matched: np.ndarray, npos: int) -> Curves:
+def _curves(gt: GtClassBoxes, pred: PredClassBoxes, order: np.ndarray, matched: np.ndarray, npos: int) -> Curves:
     """The nuScenes curves from the kept predictions (by rank) and their matched GT (-1: none)."""
     gt_idx = matched[order]
     is_tp = gt_idx >= 0
@@ -157,7 +171,7 @@ def _cummean(x: np.ndarray) -> np.ndarray:
     return np.cumsum(x.astype(float)) / counts
 
 
-def _greedy_match(gt: ClassBoxes, pred: ClassBoxes, order: np.ndarray,
+def _greedy_match(gt: GtClassBoxes, pred: PredClassBoxes, order: np.ndarray,
                   dist_ths: tuple[float, ...]) -> np.ndarray:
     """(T, P): per threshold and prediction, the index of its matched care GT, -1 if none.
 
@@ -215,7 +229,7 @@ def _pad(rows: list[np.ndarray]) -> np.ndarray:
     return out
 
 
-def _ignore_proximity(gt: ClassBoxes, pred: ClassBoxes) -> tuple[np.ndarray, np.ndarray]:
+def _ignore_proximity(gt: GtClassBoxes, pred: PredClassBoxes) -> tuple[np.ndarray, np.ndarray]:
     """Per prediction: BEV distance to the nearest ignore box of its frame, and whether it lies in one."""
     nearest = np.full(len(pred), np.inf)
     inside = np.zeros(len(pred), dtype=bool)

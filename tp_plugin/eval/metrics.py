@@ -13,13 +13,21 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import Literal, TypeVar, overload
 
 import numpy as np
 from pydantic import ConfigDict, Field, model_validator
 
 from registry import ConfigModel
 from tp_plugin.data.types import CLASS_NAMES, Boxes
-from tp_plugin.eval.matching import ClassBoxes, accumulate_thresholds, average_precision, tp_error
+from tp_plugin.eval.matching import (
+    ClassBoxes,
+    GtClassBoxes,
+    PredClassBoxes,
+    accumulate_thresholds,
+    average_precision,
+    tp_error,
+)
 
 ZOD_DEVKIT_NUM_CLASSES = 27  # len(zod.eval.detection.EVALUATION_CLASSES): the devkit's summary divisor
 TP_NAMES = {"ATE": "trans", "ASE": "scale", "AOE": "orient"}
@@ -128,7 +136,7 @@ def evaluate(gt: Mapping[str, Boxes], pred: Mapping[str, Boxes],
                       classes, bins, devkit, len(frames), cfg)
 
 
-def _class_metrics(gt: ClassBoxes, pred: ClassBoxes, cfg: EvalSettings) -> ClassMetrics | None:
+def _class_metrics(gt: GtClassBoxes, pred: PredClassBoxes, cfg: EvalSettings) -> ClassMetrics | None:
     num_gt = int((~gt.ignore).sum())
     if num_gt == 0:
         return None
@@ -141,7 +149,7 @@ def _class_metrics(gt: ClassBoxes, pred: ClassBoxes, cfg: EvalSettings) -> Class
                         num_gt, len(pred), int(gt.ignore.sum()))
 
 
-def _bin_ap(gt: ClassBoxes, pred: ClassBoxes, lo: float, hi: float, cfg: EvalSettings) -> float | None:
+def _bin_ap(gt: GtClassBoxes, pred: PredClassBoxes, lo: float, hi: float, cfg: EvalSettings) -> float | None:
     """AP of the boxes whose BEV range is in [lo, hi); ignore boxes are kept whatever their range."""
     g_range, p_range = _ranges(gt), _ranges(pred)
     g = gt.subset(gt.ignore | ((g_range >= lo) & (g_range < hi)))
@@ -157,16 +165,30 @@ def _ranges(boxes: ClassBoxes) -> np.ndarray:
     return np.sqrt(np.sum(xy * xy, axis=1))
 
 
-def _in_range(boxes: ClassBoxes, max_range: float) -> ClassBoxes:
+_Boxes = TypeVar("_Boxes", GtClassBoxes, PredClassBoxes)
+
+
+def _in_range(boxes: _Boxes, max_range: float) -> _Boxes:
     """Boxes with 0 < range <= max_range (the devkit's class_range filter); ignore boxes all stay."""
     r = _ranges(boxes)
     keep = (r > 0) & (r <= max_range)
-    if boxes.ignore is not None:
+    if isinstance(boxes, GtClassBoxes):
         keep |= boxes.ignore
     return boxes.subset(keep)
 
 
-def _flatten(frames: Mapping[str, Boxes], index: Mapping[str, int], is_pred: bool) -> list[ClassBoxes]:
+@overload
+def _flatten(frames: Mapping[str, Boxes], index: Mapping[str, int], is_pred: Literal[False]) -> list[GtClassBoxes]:
+    ...
+
+
+@overload
+def _flatten(frames: Mapping[str, Boxes], index: Mapping[str, int], is_pred: Literal[True]) -> list[PredClassBoxes]:
+    ...
+
+
+def _flatten(frames: Mapping[str, Boxes], index: Mapping[str, int],
+             is_pred: bool) -> list[GtClassBoxes] | list[PredClassBoxes]:
     """Per class id, the boxes of all frames in frame order, checked in one vectorised pass."""
     what = "prediction" if is_pred else "ground truth"
     names = list(frames)
@@ -184,18 +206,21 @@ def _flatten(frames: Mapping[str, Boxes], index: Mapping[str, int], is_pred: boo
     size = cat([b.size for b in parts], (0, 3), np.float64)
     yaw = cat([b.yaw for b in parts], (0,), np.float64)
     label = cat([b.label for b in parts], (0,), np.int64)
-    score = cat([b.score for b in parts if len(b)], (0,), np.float64) if is_pred else None
-    ignore = None if is_pred else cat([b.ignore for b in parts], (0,), bool)
+    # every prediction frame with boxes has scores (checked above)
+    score = cat([b.score for b in parts if b.score is not None and len(b)], (0,), np.float64) if is_pred else None
     checks = [
         ((label < 0) | (label >= len(CLASS_NAMES)), f"labels must be class ids 0..{len(CLASS_NAMES) - 1}"),
         (~(np.isfinite(center).all(1) & np.isfinite(size).all(1) & np.isfinite(yaw)
-           & (np.isfinite(score) if is_pred else True)), "boxes contain NaN or infinite values"),
+           & (np.isfinite(score) if score is not None else True)), "boxes contain NaN or infinite values"),
         ((size <= 0).any(1), "box sizes must be > 0"),
     ]
-    if is_pred:
+    if score is not None:
         checks.append(((score < 0) | (score > 1), "scores must be in [0, 1]"))
     for bad, message in checks:
         if bad.any():
             raise ValueError(f"{what} frame {names[owner[np.argmax(bad)]]!r}: {message}")
-    flat = ClassBoxes(frame, center, size, yaw, score, ignore)
-    return [flat.subset(label == k) for k in range(len(CLASS_NAMES))]
+    if score is not None:
+        pred = PredClassBoxes(frame, center, size, yaw, score)
+        return [pred.subset(label == k) for k in range(len(CLASS_NAMES))]
+    gt = GtClassBoxes(frame, center, size, yaw, cat([b.ignore for b in parts], (0,), bool))
+    return [gt.subset(label == k) for k in range(len(CLASS_NAMES))]

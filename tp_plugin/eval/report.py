@@ -59,11 +59,11 @@ def format_report(result: EvalResult) -> str:
         "",
     ]
     head = ["NDS", "mATE", "mASE", "mAOE", "mAP"] + [f"AP {name}" for name in CLASS_NAMES]  # the classes' own names
-    row = [result.nds, result.mate, result.mase, result.maoe, result.map]
-    row += [None if result.classes[n] is None else result.classes[n].ap for n in CLASS_NAMES]
+    row: list[float | None] = [result.nds, result.mate, result.mase, result.maoe, result.map]
+    row += [None if (m := result.classes[n]) is None else m.ap for n in CLASS_NAMES]
     lines += _table(head, [row])
     lines += ["", f"Per class (errors at {cfg.dist_th_tp:g} m; counts in range):"]
-    per_class = []
+    per_class: list[list[str | float | None]] = []
     for name in CLASS_NAMES:
         m = result.classes[name]
         if m is None:

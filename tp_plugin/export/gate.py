@@ -15,8 +15,6 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from torch import nn
-
 from tp_plugin import __version__
 
 from .graphs import DENSE_FILE, ENCODER_FILE, OPSET, GraphSpec, export_graphs, is_recurrent
@@ -34,6 +32,7 @@ from .staging import StagedDir
 
 if TYPE_CHECKING:
     from constraints import Report
+    from tp_plugin.models.protocol import DetectorModule
 
 DEFAULT_TARGET = "orin-dla-trt10"
 ENCODER_TARGET = "gpu-trt10"
@@ -51,7 +50,7 @@ class ExportResult:
     graphs: dict[str, GraphSpec]
 
 
-def model_identity(model: nn.Module) -> tuple[str, dict[str, Any] | None]:
+def model_identity(model: object) -> tuple[str, dict[str, Any] | None]:
     """(registered name, full config) of a registry-built model; (class name, None) otherwise."""
     config = getattr(model, "config", None)
     if isinstance(config, dict) and isinstance(config.get("type"), str):
@@ -59,7 +58,7 @@ def model_identity(model: nn.Module) -> tuple[str, dict[str, Any] | None]:
     return type(model).__name__, None
 
 
-def runtime_spec(model: nn.Module) -> RuntimeSpec:
+def runtime_spec(model: DetectorModule) -> RuntimeSpec:
     """What the streaming runtime needs besides the graphs: grids, N_t, point columns, the state mode.
 
     `state`: "none" (single pass), "hidden" (h_new is fed back as h_prev with the next scan's ego
@@ -67,7 +66,8 @@ def runtime_spec(model: nn.Module) -> RuntimeSpec:
     current frame, run through the graphs from a zero state every frame). `input_scans` scans are
     aggregated into one encoder input (multi-frame models, with a time-lag column).
     """
-    recurrent = is_recurrent(model)
+    stateful = model if is_recurrent(model) else None
+    recurrent = stateful is not None
     window = model.state_kind == "window"
     return RuntimeSpec(
         grid=model.grid,
@@ -78,8 +78,8 @@ def runtime_spec(model: nn.Module) -> RuntimeSpec:
         time_lag=int(model.point_dims) == 5,
         recurrent=recurrent,
         state="window" if window else ("hidden" if recurrent else "none"),
-        state_shape=[int(n) for n in model.zero_state(1).shape] if recurrent else None,
-        memory_grid=model.memory_grid if recurrent else None,
+        state_shape=[int(n) for n in stateful.zero_state(1).shape] if stateful is not None else None,
+        memory_grid=stateful.memory_grid if stateful is not None else None,
         window=int(model.num_scans) if window else None,
     )
 
@@ -108,7 +108,7 @@ def versions() -> Versions:
 
 
 def export(
-    model: nn.Module,
+    model: DetectorModule,
     out: str | os.PathLike[str],
     *,
     target: str = DEFAULT_TARGET,

@@ -24,10 +24,13 @@ import warnings
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, TypeGuard, cast
 
 import torch
 from torch import nn
+
+if TYPE_CHECKING:
+    from tp_plugin.models.protocol import DetectorModule, StatefulDetectorModule
 
 OPSET = 18
 """Pinned ONNX opset: the lowest with ScatterElements(reduction="max") for the encoder's scatter-max."""
@@ -72,7 +75,7 @@ class GraphSpec:
         return {"inputs": [t.to_dict() for t in self.inputs], "outputs": [t.to_dict() for t in self.outputs]}
 
 
-def is_recurrent(model: nn.Module) -> bool:
+def is_recurrent(model: DetectorModule) -> TypeGuard[StatefulDetectorModule]:
     """Whether the detector's dense part carries a hidden state (h_prev in, h_new out): state_kind != "none"."""
     from tp_plugin.models.protocol import is_recurrent as has_state
 
@@ -83,7 +86,7 @@ def _dtype_name(t: torch.Tensor) -> str:
     return str(t.dtype).removeprefix("torch.")
 
 
-def example_inputs(model: nn.Module, seed: int = 0) -> tuple[tuple[torch.Tensor, ...], tuple[torch.Tensor, ...]]:
+def example_inputs(model: DetectorModule, seed: int = 0) -> tuple[tuple[torch.Tensor, ...], tuple[torch.Tensor, ...]]:
     """Random (encoder inputs, dense inputs) with the graphs' static shapes (batch 1), from `seed`.
 
     Points fill the pillar grid's range with a random validity mask; the BEV is non-negative like
@@ -98,14 +101,15 @@ def example_inputs(model: nn.Module, seed: int = 0) -> tuple[tuple[torch.Tensor,
     if d > 4:
         points[..., 4:] *= 0.2  # time lag of a few 10 Hz scans
     mask = torch.rand(1, n, generator=gen) < 0.9
-    bev = torch.rand(1, model.encoder.out_channels, grid.nx, grid.ny, generator=gen)
+    channels = cast(int, model.encoder.out_channels)  # an int >= 1: the detector contract (missing_members)
+    bev = torch.rand(1, channels, grid.nx, grid.ny, generator=gen)
     dense: tuple[torch.Tensor, ...] = (bev,)
     if is_recurrent(model):
         dense = (bev, *recurrent_example_inputs(model, gen))
     return (points, mask), dense
 
 
-def recurrent_example_inputs(model: nn.Module, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+def recurrent_example_inputs(model: StatefulDetectorModule, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
     """A random hidden state and the ego map of a random ZOD-like relative transform."""
     from tp_plugin.data.transforms import pose_from_xy_yaw
     from tp_plugin.models.motion import EGO_CHANNELS
@@ -258,7 +262,7 @@ def check_graph_file(path: Path, spec: GraphSpec, opset: int) -> None:
             raise ExportFailure(f"{path.name}: graph {kind}s {got} differ from the contract {want}")
 
 
-def export_graphs(model: nn.Module, folder: str | Path, opset: int = OPSET, seed: int = 0) -> dict[str, GraphSpec]:
+def export_graphs(model: DetectorModule, folder: str | Path, opset: int = OPSET, seed: int = 0) -> dict[str, GraphSpec]:
     """Write encoder.onnx and dense.onnx of `model` into `folder`; returns their I/O specs by file name."""
     from tp_plugin.models.protocol import missing_members
 

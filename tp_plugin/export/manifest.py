@@ -18,7 +18,7 @@ import json
 import os
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Final, Literal
 
 from pydantic import (
     BaseModel,
@@ -37,8 +37,8 @@ from pydantic import (
 from tp_plugin.data.types import BevGrid
 
 MANIFEST_NAME = "manifest.json"
-FORMAT = "tp-plugin-export"
-FORMAT_VERSION = 2
+FORMAT: Final = "tp-plugin-export"
+FORMAT_VERSION: Final = 2
 """2: the manifest carries its own checksum and is validated as `ExportManifest` (1: neither)."""
 GRAPH_FILES = ("encoder.onnx", "dense.onnx")
 CHECKSUM_KEY = "checksum"

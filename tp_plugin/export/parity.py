@@ -15,14 +15,17 @@ import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
-from torch import nn
 
 from tp_plugin.data.types import Scan
 
 from .graphs import DENSE_INPUTS, DENSE_OUTPUTS, RECURRENT_INPUTS, RECURRENT_OUTPUTS, DenseGraph, is_recurrent
+
+if TYPE_CHECKING:
+    from tp_plugin.models.protocol import DetectorModule
 
 TOLERANCE = 1e-4
 
@@ -76,13 +79,13 @@ def compare(case: str, name: str, reference: np.ndarray, got: np.ndarray) -> Par
     return ParityCheck(case, name, diff if np.isfinite(diff) else float("inf"), scale)
 
 
-def _torch_dense(model: nn.Module, feeds: Sequence[np.ndarray]) -> tuple[np.ndarray, ...]:
+def _torch_dense(model: DetectorModule, feeds: Sequence[np.ndarray]) -> tuple[np.ndarray, ...]:
     graph = DenseGraph(model.dense, is_recurrent(model)).eval()
     with torch.no_grad():
         return tuple(t.numpy() for t in graph(*(torch.from_numpy(np.asarray(f)) for f in feeds)))
 
 
-def random_checks(model: nn.Module, folder: Path, seed: int, threads: int | None) -> list[ParityCheck]:
+def random_checks(model: DetectorModule, folder: Path, seed: int, threads: int | None) -> list[ParityCheck]:
     """Encoder and dense graphs on fresh random inputs (seed != the export's seed 0)."""
     from tp_plugin.export.graphs import example_inputs
     from tp_plugin.export.manifest import load_manifest
@@ -104,7 +107,8 @@ def random_checks(model: nn.Module, folder: Path, seed: int, threads: int | None
     return checks
 
 
-def sequence_checks(model: nn.Module, folder: Path, scans: Sequence[Scan], threads: int | None) -> list[ParityCheck]:
+def sequence_checks(model: DetectorModule, folder: Path, scans: Sequence[Scan],
+                    threads: int | None) -> list[ParityCheck]:
     """Stream scans through the runtime; torch eager runs the same host inputs with its own state.
 
     The torch reference of a recurrent model is its own streaming API, ``model.step(points, mask,
@@ -137,7 +141,7 @@ def sequence_checks(model: nn.Module, folder: Path, scans: Sequence[Scan], threa
 
 
 def check_parity(
-    model: nn.Module,
+    model: DetectorModule,
     folder: str | os.PathLike[str],
     scans: Sequence[Scan] | None = None,
     *,
@@ -162,7 +166,7 @@ def check_parity(
     return ParityReport(tuple(checks), tolerance, len(scans))
 
 
-def synthetic_scans(model: nn.Module, steps: int, seed: int) -> list[Scan]:
+def synthetic_scans(model: DetectorModule, steps: int, seed: int) -> list[Scan]:
     """`steps` consecutive scans of one synthetic sequence (the data layer's world)."""
     from tp_plugin.runtime.sources import synthetic_sequence
 

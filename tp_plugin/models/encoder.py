@@ -33,7 +33,8 @@ class MaskedBatchNorm1d(nn.BatchNorm1d):
     """
 
     def forward(self, x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
-        if not self.training or self.running_mean is None:
+        mean_run, var_run, tracked = self.running_mean, self.running_var, self.num_batches_tracked
+        if not self.training or mean_run is None or var_run is None or tracked is None:  # None together
             return F.batch_norm(x, self.running_mean, self.running_var, self.weight, self.bias,
                                 self.training, 0.0, self.eps)
         w = valid.unsqueeze(1).to(x.dtype)
@@ -41,12 +42,13 @@ class MaskedBatchNorm1d(nn.BatchNorm1d):
         n = count.clamp(min=1.0)
         mean = (x * w).sum(dim=(0, 2)) / n
         var = ((x - mean[None, :, None]).square() * w).sum(dim=(0, 2)) / n
+        assert self.momentum is not None  # built with one (None would be a cumulative average)
         with torch.no_grad():
             step = self.momentum * (count > 0).to(x.dtype)
             unbiased = var * n / (n - 1.0).clamp(min=1.0)
-            self.running_mean.mul_(1 - step).add_(step * mean)
-            self.running_var.mul_(1 - step).add_(step * unbiased)
-            self.num_batches_tracked.add_((count > 0).long())
+            mean_run.mul_(1 - step).add_(step * mean)
+            var_run.mul_(1 - step).add_(step * unbiased)
+            tracked.add_((count > 0).long())
         out = (x - mean[None, :, None]) * torch.rsqrt(var[None, :, None] + self.eps)
         return out * self.weight[None, :, None] + self.bias[None, :, None]
 

@@ -55,7 +55,9 @@ class AnchorFreeHead(nn.Module):
         self.rot = nn.Conv2d(in_channels, 2, 1)  # sin, cos
         for conv in (self.cls, self.loc, self.size, self.rot):
             nn.init.normal_(conv.weight, std=0.01)
+            assert conv.bias is not None  # every conv here is built with a bias
             nn.init.zeros_(conv.bias)
+        assert self.cls.bias is not None and self.size.bias is not None
         with torch.no_grad():
             self.cls.bias.copy_(torch.log(torch.tensor(class_prior, dtype=torch.float32)))
             self.size.bias.fill_(size_bias)

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from typing import Any, ClassVar
+from typing import Any, ClassVar, TypeAlias
 
 import numpy as np
 import torch
@@ -75,7 +75,7 @@ def identity_transform6(batch: int, device: torch.device | str | None = None) ->
     return torch.tensor([1.0, 0.0, 0.0, 1.0, 0.0, 0.0], device=device).repeat(batch, 1)
 
 
-def normalise_transform6(transform6: torch.Tensor) -> torch.Tensor:
+def normalise_transform6(transform6: torch.Tensor | np.ndarray) -> torch.Tensor:
     """(B, 6) -> (B, 6) of order 1 within the ZOD-like range (keeps FP16 precision on the DLA)."""
     t = check_transform6(transform6)
     s, c = math.sin(EGO_YAW_SCALE), 1.0 - math.cos(EGO_YAW_SCALE)
@@ -271,6 +271,10 @@ class PreprocessingMotionConfig(LegacyKeysConfig):
 
     LEGACY: ClassVar[tuple[str, ...]] = ("num_scans",)
     channels: int = Field(64, ge=1, description="hidden-state channels (= memory.hidden_channels)")
+
+
+MotionConfig: TypeAlias = ConvMotionConfig | InterpolationMotionConfig | PreprocessingMotionConfig
+"""The configs of the MOTION entries (`conv`, `interpolation`, `preprocessing`): what a `motion` field holds."""
 
 
 def check_legacy_motion(cfg: ConfigModel, memory_grid: BevGrid, num_scans: int) -> None:

@@ -80,7 +80,9 @@ def aux_occupancy_loss(logits: torch.Tensor | Sequence[torch.Tensor],
     all-free target reduces to plain BCE on the free cells.
     """
     if isinstance(logits, torch.Tensor):
-        logits, targets = [logits], [targets]
+        logits = [logits]
+    if isinstance(targets, torch.Tensor):
+        targets = [targets]
     if len(logits) != len(targets) or not logits:
         raise ValueError(f"need as many aux targets as logits (>= 1), got {len(logits)} and {len(targets)}")
     for lg, tg in zip(logits, targets, strict=True):

@@ -164,7 +164,9 @@ class PillarPoints(NamedTuple):
     """Pillarized points: decorated features, one flat cell index and validity per point."""
 
     features: torch.Tensor  # (B, F, N) float32, zero where not valid
-    index: torch.Tensor  # (B, N) int64 in [0, L*W); 0 for invalid points (which carry zero weight)
+    # (B, N) int64 in [0, L*W); 0 for invalid points (which carry zero weight). A namedtuple field may
+    # shadow tuple.index; mypy reads it as overriding typeshed's tuple.index method.
+    index: torch.Tensor  # type: ignore[assignment]
     valid: torch.Tensor  # (B, N) bool
 
 

@@ -122,6 +122,32 @@ class RecurrentDetector(Detector, Protocol):
     def make_ego_map(self, transform6: torch.Tensor | np.ndarray | None, batch: int) -> torch.Tensor: ...
 
 
+class DetectorModule(Detector, Protocol):
+    """A `Detector` that is a torch module, as the built-in models are: the type export and training take.
+
+    For type checkers only (typing has no intersection of a class and a protocol, so the `nn.Module`
+    members export uses are repeated here); the run-time checks are `check_detector` and `missing_members`.
+    """
+
+    training: bool
+
+    def eval(self) -> Any: ...
+
+    def train(self, mode: bool = True) -> Any: ...
+
+
+class StatefulDetectorModule(DetectorModule, Protocol):
+    """A `DetectorModule` with state between scans (``state_kind`` "hidden" or "window", see `is_recurrent`):
+    export feeds its dense graph an all-zero state and an ego map on the memory grid."""
+
+    @property
+    def memory_grid(self) -> BevGrid: ...
+
+    def make_ego_map(self, transform6: torch.Tensor | np.ndarray | None, batch: int) -> torch.Tensor: ...
+
+    def zero_state(self, batch: int) -> torch.Tensor: ...
+
+
 DETECTOR_MEMBERS: tuple[str, ...] = ("encoder", "dense", "n_points", "num_scans", "point_dims", "state_kind", "grid",
                                      "head_grid", "prepare", "forward_train", "step", "zero_state", "aux_loss")
 CALLABLE_MEMBERS = frozenset({"prepare", "forward_train", "step", "zero_state", "aux_loss"})

@@ -34,7 +34,8 @@ from __future__ import annotations
 
 import contextlib
 import math
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
+from typing import cast
 
 import torch
 import torch.nn.functional as F
@@ -164,6 +165,10 @@ def remove_offset(rest: torch.Tensor, gates: torch.Tensor, offsets: list[float])
 class ShiftStage(nn.Module):
     """One gated 1-D shift: h (B, C, H, W), gates (B, K, H, W) -> sum_k gates_k * h shifted by o_k."""
 
+    shift_kernel: torch.Tensor  # buffers, registered in __init__
+    repeat_kernel: torch.Tensor
+    sum_kernel: torch.Tensor
+
     def __init__(self, channels: int, axis: str, step: int, radius: int, chunk_channels: int | None = None) -> None:
         super().__init__()
         if axis not in ("x", "y"):
@@ -209,12 +214,15 @@ class ShiftStage(nn.Module):
         pad = self.radius * self.step
         size = h.shape[2] if self.axis == "x" else h.shape[3]
         padded = F.pad(h, (0, 0, pad, pad) if self.axis == "x" else (pad, pad, 0, 0))
-        out = None
-        for k in range(self.taps):
+
+        def term(k: int) -> torch.Tensor:
             s = k * self.step
             part = padded[:, :, s : s + size] if self.axis == "x" else padded[:, :, :, s : s + size]
-            term = part * gates[:, k : k + 1]
-            out = term if out is None else out + term
+            return part * gates[:, k : k + 1]
+
+        out = term(0)
+        for k in range(1, self.taps):
+            out = out + term(k)
         return out
 
 
@@ -231,6 +239,8 @@ class ShiftWarp(nn.Module):
     are cell coordinates. The displacement is linear, without bias, in [motion, motion x motion,
     motion x coordinates], so no motion means no warp whatever the weights.
     """
+
+    select_kernel: torch.Tensor  # a buffer, registered in __init__
 
     def __init__(self, channels: int, ego_channels: int, motion_channels: int, max_shift_cells: int = 11,
                  chunk_channels: int | None = None) -> None:
@@ -249,9 +259,9 @@ class ShiftWarp(nn.Module):
             sel[2, i, i] = 1.0
         self.register_buffer("select_kernel", sel, persistent=False)
         self.num_features = motion_channels + len(self.pairs)
-        self.displacement = nn.ModuleDict({axis: nn.Conv2d(self.num_features, 1, 1, bias=False)
-                                           for axis in ("x", "y")})
-        for conv in self.displacement.values():  # ~no warp at start; not exactly 0 so ReLU kinks pass gradient
+        displacement = {axis: nn.Conv2d(self.num_features, 1, 1, bias=False) for axis in ("x", "y")}
+        self.displacement = nn.ModuleDict(displacement)
+        for conv in displacement.values():  # ~no warp at start; not exactly 0 so ReLU kinks pass gradient
             nn.init.normal_(conv.weight, std=1e-3)
         self.stages = nn.ModuleDict({
             axis: nn.ModuleList([ShiftStage(channels, axis, s, r, chunk_channels) for s, r in self.plan])
@@ -293,7 +303,8 @@ class ShiftWarp(nn.Module):
     def warp_axis(self, h: torch.Tensor, d: torch.Tensor, axis: str) -> torch.Tensor:
         """Move h along one axis by the offsets d: coarse box-gated stages, then the fine tent stage."""
         rest = clamp_map(d, float(self.reach_cells))
-        for stage in self.stages[axis]:
+        stages = cast(Sequence[ShiftStage], self.stages[axis])  # the ModuleList of ShiftStages built in __init__
+        for stage in stages:
             reach = float(stage.radius * stage.step)
             if stage.step == 1:
                 h = stage(h, tent_gates(clamp_map(rest, reach), stage.offsets))
@@ -319,12 +330,15 @@ class ShiftWarp(nn.Module):
         s, c = math.sin(yaw_scale), 1.0 - math.cos(yaw_scale)
         ts, cs = translation_scale, coord_scale
         index = {pair: self.motion_channels + p for p, pair in enumerate(self.pairs)}
-        terms = {  # feature -> coefficient (metres), from the derivation above; e: r11 r12 r21 r22 tx ty x y
+        # feature -> coefficient (metres), from the derivation above; e: r11 r12 r21 r22 tx ty x y
+        terms: dict[str, dict[int | tuple[int, int], float]] = {
             "x": {(3, 6): -c * cs, (2, 7): s * cs, 4: -ts, (3, 4): c * ts},
             "y": {(1, 6): s * cs, (1, 4): -s * ts, (3, 7): c * cs, 5: -ts, (3, 5): -c * ts},
         }
         for axis, coeffs in terms.items():
-            weight = self.displacement[axis].weight
+            conv = self.displacement[axis]
+            assert isinstance(conv, nn.Conv2d)  # built so in __init__
+            weight = conv.weight
             weight.zero_()
             for key, value in coeffs.items():
                 weight[0, key if isinstance(key, int) else index[key], 0, 0] = value / cell_size

@@ -15,7 +15,7 @@ this drops most of the blob's duplicates before NMS (the trade-off: the pipeline
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from typing import Any
 
 import numpy as np
@@ -29,7 +29,7 @@ BOX_CHANNELS = 8
 
 def score_thresholds(threshold: float | Sequence[float], num_classes: int = len(CLASS_NAMES)) -> tuple[float, ...]:
     """A per-class threshold tuple from one value or one value per class, validated to [0, 1]."""
-    values = (float(threshold),) * num_classes if np.isscalar(threshold) else tuple(map(float, threshold))
+    values = tuple(map(float, threshold)) if isinstance(threshold, Iterable) else (float(threshold),) * num_classes
     if len(values) != num_classes:
         raise ValueError(f"need 1 or {num_classes} score thresholds ({', '.join(CLASS_NAMES)}), got {len(values)}")
     if any(not 0.0 <= v <= 1.0 for v in values):

@@ -54,9 +54,9 @@ class GraphSession:
         """Outputs by name for inputs by name (each must have the graph's exact static shape and dtype)."""
         if set(feeds) != set(self.inputs):
             raise ValueError(f"{self.path.name}: expected inputs {sorted(self.inputs)}, got {sorted(feeds)}")
-        arrays = {}
+        arrays: dict[str, np.ndarray] = {}
         for name, (shape, dtype) in self.inputs.items():
-            arr = np.ascontiguousarray(feeds[name], dtype=DTYPES[dtype])
+            arr: np.ndarray = np.ascontiguousarray(feeds[name], dtype=DTYPES[dtype])
             if arr.shape != shape:
                 raise ValueError(f"{self.path.name}: input {name!r} must have shape {shape}, got {arr.shape}")
             arrays[name] = arr

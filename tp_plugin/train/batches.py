@@ -53,7 +53,7 @@ def scans_read(model: Any, num_past: int) -> int:
     return int(model.num_scans)
 
 
-class TrainFrames:
+class TrainFrames(torch.utils.data.Dataset[TrainSample]):
     """Map-style dataset over a frame source, indexed by SampleRequest (see the module docstring)."""
 
     def __init__(self, cache: FrameSource, model: Any, augment: AugmentConfig) -> None:
@@ -93,8 +93,8 @@ def inputs_to(inputs: ModelInputs, device: torch.device) -> ModelInputs:
     """The model inputs moved to a device (a no-op on CPU)."""
     if device.type == "cpu":
         return inputs
-    return type(inputs)(*[tuple(t.to(device, non_blocking=True) for t in v) if isinstance(v, tuple)
-                          else v.to(device, non_blocking=True) for v in inputs])
+    return type(inputs)._make([tuple(t.to(device, non_blocking=True) for t in v) if isinstance(v, tuple)
+                               else v.to(device, non_blocking=True) for v in inputs])
 
 
 def targets_to(targets: HeadTargets, device: torch.device) -> HeadTargets:

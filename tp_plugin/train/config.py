@@ -2,8 +2,8 @@
 
 Validated like the model configs (`extra="forbid"` everywhere, dotted paths and close matches in
 errors); `apply_overrides` gives `tp train --set dotted.key=value` the same checks. The model and the
-two datasets are registry components (`Component[MODELS]`, `Component[DATASETS]`), so their configs
-are validated by their own registries.
+two datasets are registry components (`Component[ConfigModel, MODELS]`, `Component[ConfigModel, DATASETS]`),
+so their configs are validated by their own registries.
 """
 
 from __future__ import annotations
@@ -99,9 +99,12 @@ class DataConfig(ConfigModel):
 class TrainConfig(ConfigModel):
     """Everything one `tp train` run needs; `config.json` in the run folder is this, resolved."""
 
-    model: Component[MODELS] = {"type": "pointpillars"}
-    train_data: Component[DATASETS] = {"type": "synthetic", "split": "train", "num_frames": 2000}
-    val_data: Component[DATASETS] = {"type": "synthetic", "split": "val", "num_frames": 60}
+    # any registered model or dataset (plugins included), so their configs are only known as ConfigModels
+    model: Component[ConfigModel, MODELS] = Field(default={"type": "pointpillars"}, validate_default=True)
+    train_data: Component[ConfigModel, DATASETS] = Field(
+        default={"type": "synthetic", "split": "train", "num_frames": 2000}, validate_default=True)
+    val_data: Component[ConfigModel, DATASETS] = Field(
+        default={"type": "synthetic", "split": "val", "num_frames": 60}, validate_default=True)
     steps: int = Field(2000, ge=1, description="optimiser steps")
     batch_size: int = Field(2, ge=1, description="samples per step (per process under DDP)")
     seed: int = Field(0, ge=0)

@@ -166,11 +166,13 @@ def prior_logits(frequencies: Frequencies) -> torch.Tensor:
 def init_class_bias(head: AnchorFreeHead, frequencies: Frequencies) -> None:
     """Set the head's class conv to bias prior_logits(frequencies) and zero weight: softmax == priors."""
     bias = prior_logits(frequencies)
-    if bias.shape != head.cls.bias.shape:
-        raise ValueError(f"head has {head.cls.bias.numel()} class channels (background + {head.num_classes}) "
+    cls_bias = head.cls.bias
+    assert cls_bias is not None  # AnchorFreeHead builds its convs with a bias
+    if bias.shape != cls_bias.shape:
+        raise ValueError(f"head has {cls_bias.numel()} class channels (background + {head.num_classes}) "
                          f"but {bias.numel()} frequencies were given")
     with torch.no_grad():
-        head.cls.bias.copy_(bias.to(head.cls.bias))
+        cls_bias.copy_(bias.to(cls_bias))
         head.cls.weight.zero_()
 
 

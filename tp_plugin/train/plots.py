@@ -11,7 +11,8 @@ from tp_plugin.atomic import write_bytes_atomic
 
 def read_metrics(path: Path) -> tuple[list[dict], list[dict]]:
     """(train records, eval records) of a run's metrics.jsonl."""
-    train, evals = [], []
+    train: list[dict] = []
+    evals: list[dict] = []
     if path.is_file():
         for line in path.read_text().splitlines():
             if line.strip():

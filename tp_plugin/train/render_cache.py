@@ -32,7 +32,7 @@ import zipfile
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple, TypeVar
 
 import numpy as np
 
@@ -40,12 +40,16 @@ from tp_plugin.atomic import write_bytes_atomic, write_text_atomic
 from tp_plugin.data.synthetic import Scene, SyntheticDataset
 from tp_plugin.data.types import Boxes, Frame, Scan
 
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
+
 CACHE_FORMAT = 1
 """Bumped whenever the file layout or content changes; part of the key, so old caches are not read."""
 
 _BOX_FIELDS = ("center", "size", "yaw", "label", "track_id", "rows")
 _SCAN_FIELDS = ("points", "timestamp", "pose", "counts")
 _LOAD_ERRORS = (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile)
+_T = TypeVar("_T")
 
 
 class CachedFrame(NamedTuple):
@@ -83,9 +87,9 @@ def cache_key(dataset: SyntheticDataset, margin: float) -> str:
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
-def _npz_bytes(**arrays: np.ndarray) -> bytes:
+def _npz_bytes(**arrays: ArrayLike) -> bytes:
     buf = io.BytesIO()
-    np.savez(buf, **arrays)
+    np.savez(buf, allow_pickle=True, **arrays)  # numpy's default, named so no array can be taken for it
     return buf.getvalue()
 
 
@@ -171,11 +175,13 @@ class RenderCache:
         """
         todo = [self._checked_index(i) for i in indices]
         n = self._num_scans(num_scans)
+        done_frames: Iterable[int]
         if workers > 0 and todo:
             from torch.utils.data import DataLoader
 
-            done_frames = DataLoader(_WarmFrames(self, todo, n), batch_size=None, num_workers=workers,
-                                     collate_fn=_identity)
+            # a map-style dataset (len and getitem), which DataLoader takes; torch annotates it as a Dataset
+            done_frames = DataLoader(_WarmFrames(self, todo, n), batch_size=None,  # type: ignore[arg-type]
+                                     num_workers=workers, collate_fn=_identity)
         else:
             done_frames = (self._warm_frame(index, n) for index in todo)
         for done, _ in enumerate(done_frames, start=1):
@@ -220,7 +226,7 @@ class _WarmFrames:
         return self.cache._warm_frame(self.todo[i], self.num_scans)
 
 
-def _identity(item: int) -> int:
+def _identity(item: _T) -> _T:
     return item
 
 
@@ -260,7 +266,7 @@ class _FrameLoader:
         self.cache.stats.repaired += 1
         return None
 
-    def _write(self, path: Path, **arrays: np.ndarray) -> None:
+    def _write(self, path: Path, **arrays: ArrayLike) -> None:
         self.dir.mkdir(parents=True, exist_ok=True)
         write_bytes_atomic(path, _npz_bytes(**arrays))
 

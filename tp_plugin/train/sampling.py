@@ -27,7 +27,8 @@ _K_STREAM, _SAMPLE_STREAM = 0, 1  # keep the two seed streams apart
 class SampleRequest(NamedTuple):
     """One sample of a batch: the dataset index, the past scans to warm up on and its own RNG seed."""
 
-    index: int
+    # a namedtuple field may shadow tuple.index; mypy reads it as overriding typeshed's tuple.index method
+    index: int  # type: ignore[assignment]
     num_past: int
     seed: int
 
@@ -57,8 +58,10 @@ class TrainBatchSampler(Sampler[list[SampleRequest]]):
             raise ValueError(f"k_range must have k_min <= k_max, got {k_range!r}")
         self.k_range = (k_min, k_max)
         self.drop_last = bool(drop_last)
-        self._shards = DistributedSampler(range(self.num_samples), num_replicas=self.world_size, rank=self.rank,
-                                          shuffle=True, seed=self.seed, drop_last=self.drop_last)
+        # torch annotates the dataset as a Dataset, though the sampler only takes its len()
+        self._shards: DistributedSampler[int] = DistributedSampler(
+            range(self.num_samples), num_replicas=self.world_size, rank=self.rank,  # type: ignore[arg-type]
+            shuffle=True, seed=self.seed, drop_last=self.drop_last)
         per_rank = self._shards.num_samples
         self._len = per_rank // self.batch_size if self.drop_last else -(-per_rank // self.batch_size)
         if self._len == 0:

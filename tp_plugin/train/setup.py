@@ -96,7 +96,7 @@ def freeze_modules(model: nn.Module, paths: Sequence[str]) -> list[str]:
 def frozen_norms(model: nn.Module, paths: Sequence[str]) -> list[nn.Module]:
     """The batch norms under frozen paths: they stay in eval mode (running statistics fixed)."""
     modules = dict(model.named_modules())
-    out = []
+    out: list[nn.Module] = []
     for path in paths:
         out += [m for m in modules[path].modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
     return out
@@ -114,7 +114,8 @@ def set_train_mode(model: nn.Module, frozen: Iterable[nn.Module]) -> None:
 # ---------------------------------------------------------------------------------------------
 def make_optimizer(model: nn.Module, cfg: OptimConfig) -> torch.optim.AdamW:
     """AdamW over the trainable parameters; no weight decay on biases and norm weights (1-D tensors)."""
-    decay, plain = [], []
+    decay: list[nn.Parameter] = []
+    plain: list[nn.Parameter] = []
     for p in model.parameters():
         if p.requires_grad:
             (plain if p.dim() <= 1 else decay).append(p)

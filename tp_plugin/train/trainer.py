@@ -25,7 +25,7 @@ from torch import nn
 
 from tp_plugin.atomic import write_text_atomic
 from tp_plugin.models.head import AnchorFreeHead
-from tp_plugin.models.protocol import check_detector
+from tp_plugin.models.protocol import DetectorModule, check_detector
 from tp_plugin.models.weights import CheckpointError, save_weights, transfer_weights
 from tp_plugin.registries import DATASETS, MODELS, load_builtins
 
@@ -57,7 +57,7 @@ class TrainError(ValueError):
 class _ForwardTrain(nn.Module):
     """`forward(inputs) == model.forward_train(inputs, grad_steps=m)`, so DDP sees the training forward."""
 
-    def __init__(self, model: nn.Module, grad_steps: int | None) -> None:
+    def __init__(self, model: DetectorModule, grad_steps: int | None) -> None:
         super().__init__()
         self.model = model
         self.grad_steps = grad_steps
@@ -184,7 +184,7 @@ class _Run:
         self.step, self.best = 0, {"nds": -1.0, "step": None}
         if resume:
             self._resume()
-        self.forward = _ForwardTrain(self.model, cfg.cycle.grad_steps)
+        self.forward: nn.Module = _ForwardTrain(self.model, cfg.cycle.grad_steps)  # DDP wraps it under torchrun
         if dist.distributed:
             from torch.nn.parallel import DistributedDataParallel
 
@@ -218,9 +218,10 @@ class _Run:
         head = getattr(self.model.dense, "head", None)  # plugin models may have another head: left as built
         transferred = self.transfer_report is not None and any(
             name == "dense.head.cls.weight" for name in self.transfer_report.get("transferred", []))
-        initialise = isinstance(head, AnchorFreeHead) and not transferred
-        if initialise:
+        initialise = False
+        if isinstance(head, AnchorFreeHead) and not transferred:
             init_class_bias(head, freq)
+            initialise = True
         stats["bias_initialised"] = initialise
         if self.dist.is_main:
             write_text_atomic(path, json.dumps(stats, indent=2) + "\n")
@@ -258,8 +259,10 @@ class _Run:
             if not isinstance(cache, RenderCache):  # frames read from disk: nothing to render
                 continue
             bar = _bar(count, f"render cache ({name}, {scans} scan{'s' if scans > 1 else ''} a frame)", self.progress)
-            cache.warm(range(count), scans, progress=lambda done, total, bar=bar: bar.update(done - bar.n),
-                       workers=os.cpu_count() or 1)
+            def advance(done: int, total: int, bar: Any = bar) -> None:
+                bar.update(done - bar.n)
+
+            cache.warm(range(count), scans, progress=advance, workers=os.cpu_count() or 1)
             bar.close()
 
     # -- the loop ---------------------------------------------------------------------------------

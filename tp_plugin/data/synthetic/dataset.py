@@ -135,7 +135,8 @@ class SyntheticDataset:
         A box is ignored when its object has no point in that scan nor in the up to `num_past` scans
         before it in the sequence. The last scan and boxes equal `self[index]`'s keyframe.
         """
-        scans, boxes = [], []
+        scans: list[Scan] = []
+        boxes: list[Boxes | None] = []
         for scan, b in self.iter_sequence(index, num_scans):
             scans.append(scan)
             boxes.append(b)

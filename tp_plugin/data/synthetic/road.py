@@ -12,8 +12,10 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 RoadKind = Literal["straight", "curved", "turning"]
+ROAD_KINDS: tuple[RoadKind, ...] = ("straight", "curved", "turning")
 
 STEP = 0.25  # metres between tabulated road samples
 
@@ -60,7 +62,7 @@ class Road:
     def curvature_at(self, s: np.ndarray) -> np.ndarray:
         return np.interp(s, self.s, self.curvature)
 
-    def to_world(self, s: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def to_world(self, s: ArrayLike, d: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
         """World (x, y) of Frenet points (s, d) and the road heading there."""
         s = np.asarray(s, dtype=np.float64)
         d = np.asarray(d, dtype=np.float64)
@@ -76,8 +78,8 @@ def make_road(kind: RoadKind, rng: np.random.Generator, s_min: float, s_max: flo
     if kind == "straight":
         return Road.from_curvature(kind, s_min, s_max, np.zeros_like)
     if kind == "curved":
-        kappa = float(rng.choice([-1.0, 1.0]) / rng.uniform(150.0, 800.0))
-        return Road.from_curvature(kind, s_min, s_max, lambda s: np.full_like(s, kappa))
+        constant = float(rng.choice([-1.0, 1.0]) / rng.uniform(150.0, 800.0))
+        return Road.from_curvature(kind, s_min, s_max, lambda s: np.full_like(s, constant))
     radius = float(rng.uniform(20.0, 40.0))
     sign = float(rng.choice([-1.0, 1.0]))
     length = 0.5 * np.pi * radius
@@ -110,10 +112,10 @@ class SpeedProfile:
         t_stop, t_max = -self.v0 / self.accel, (self.v_max - self.v0) / self.accel
         return min(t_stop, t_max), max(t_stop, t_max)
 
-    def speed(self, t: np.ndarray) -> np.ndarray:
+    def speed(self, t: ArrayLike) -> np.ndarray:
         return np.clip(self.v0 + self.accel * np.asarray(t, dtype=np.float64), 0.0, self.v_max)
 
-    def distance(self, t: np.ndarray) -> np.ndarray:
+    def distance(self, t: ArrayLike) -> np.ndarray:
         t = np.asarray(t, dtype=np.float64)
         if self.accel == 0.0:
             return self.v0 * t

@@ -16,7 +16,7 @@ from ..transforms import pose_from_xy_yaw
 from ..types import Boxes, class_id
 from . import shapes
 from .primitives import Primitives
-from .road import Road, SpeedProfile, make_road, make_speed_profile
+from .road import ROAD_KINDS, Road, SpeedProfile, make_road, make_speed_profile
 
 SEGMENT = 50.0  # metres of road per content generator
 BEHIND, AHEAD = 200.0, 300.0  # metres of road populated behind the earliest ego position and ahead of s = 0
@@ -147,7 +147,7 @@ def generate_scene(seed: int, scene_id: int, history: float, density: float = 1.
     if not history >= 0:
         raise ValueError(f"history must be >= 0 seconds, got {history!r}")
     rng = np.random.default_rng([seed, scene_id, 1])
-    kind = str(rng.choice(["straight", "curved", "turning"], p=[0.4, 0.35, 0.25]))
+    kind = ROAD_KINDS[int(rng.choice(len(ROAD_KINDS), p=[0.4, 0.35, 0.25]))]  # the same draw as choosing the names
     environment = "urban" if rng.random() < 0.6 else "suburban"
     layout = URBAN if environment == "urban" else SUBURBAN
     speed = make_speed_profile(kind, rng)

@@ -5,6 +5,7 @@ ground under the box centre). A road user's annotated box is (0, 0, height/2) wi
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .primitives import BOX, CYLINDER, ELLIPSOID, Primitives
 
@@ -97,7 +98,7 @@ def bush(rng: np.random.Generator) -> list[Row]:
              float(rng.uniform(0, np.pi)), float(rng.uniform(0.35, 0.55)))]
 
 
-def rows_to_primitives(rows: list[Row], instance: list[int]) -> Primitives:
+def rows_to_primitives(rows: list[Row], instance: ArrayLike) -> Primitives:
     """A primitive table from template rows and the instance id of each row."""
     if not rows:
         return Primitives.empty()

@@ -11,7 +11,7 @@ made of the plain functions in tp_plugin.models.pillars and tp_plugin.models.inp
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -22,10 +22,10 @@ from registry import Component, ConfigModel
 from tp_plugin.data.types import BevGrid, Frame
 from tp_plugin.registries import BACKBONES, ENCODERS, HEADS
 
-from ..backbone import PointPillarsBackbone
+from ..backbone import PointPillarsBackbone, PointPillarsBackboneConfig
 from ..budget import detector_problems
-from ..encoder import PillarFeatureEncoder
-from ..head import AnchorFreeHead, HeadOutput
+from ..encoder import DynamicPillarsConfig, PillarFeatureEncoder
+from ..head import AnchorFreeHead, AnchorFreeHeadConfig, HeadOutput
 from ..inputs import frame_points
 from ..pillars import SubsampleMode, collate, prepare_points
 from ..protocol import FrameBatch, StateKind, TrainOutput
@@ -56,11 +56,18 @@ def check_encoder_backbone(encoder: PillarFeatureEncoder, backbone: PointPillars
         raise ValueError(f"the {g.nx} x {g.ny} pillar grid is not divisible by the backbone's total stride {s}")
 
 
+class _DenseWithBackbone(Protocol):
+    """A dense half that runs a pillar backbone (what `PillarGeometry` reads the output stride of)."""
+
+    @property
+    def backbone(self) -> PointPillarsBackbone: ...
+
+
 class PillarGeometry:
     """The grids of a detector with `.encoder` (the pillar grid) and `.dense.backbone` (its output stride)."""
 
     encoder: PillarFeatureEncoder
-    dense: nn.Module
+    dense: _DenseWithBackbone
 
     @property
     def grid(self) -> BevGrid:
@@ -79,6 +86,8 @@ class PillarDetector(PillarGeometry, nn.Module):
     forward(points (B, N, D) float32, mask (B, N) bool) -> HeadOutput on the head grid
     (`head_grid`: the pillar grid downsampled by the backbone stride).
     """
+
+    dense: DenseDetector
 
     def __init__(self, encoder: PillarFeatureEncoder, backbone: PointPillarsBackbone, head: AnchorFreeHead,
                  n_points: int = 200_000, num_scans: int = 1, subsample: SubsampleMode = "random") -> None:
@@ -163,9 +172,11 @@ class PillarDetectorConfig(ConfigModel):
     n_points: int = Field(200_000, ge=1, description="N_t: points per sample after matching")
     subsample: SubsampleMode = Field("random", description="how a cloud above N_t is thinned: 'random' "
                                      "(uniform) or 'range_aware' (near points first, far objects keep theirs)")
-    encoder: Component[ENCODERS] = {"type": "dynamic_pillars"}
-    backbone: Component[BACKBONES] = {"type": "pointpillars_backbone"}
-    head: Component[HEADS] = {"type": "anchor_free_head"}
+    encoder: Component[DynamicPillarsConfig, ENCODERS] = Field(default={"type": "dynamic_pillars"},
+                                                               validate_default=True)
+    backbone: Component[PointPillarsBackboneConfig, BACKBONES] = Field(default={"type": "pointpillars_backbone"},
+                                                                       validate_default=True)
+    head: Component[AnchorFreeHeadConfig, HEADS] = Field(default={"type": "anchor_free_head"}, validate_default=True)
 
     @model_validator(mode="after")
     def _check_encoder_backbone(self) -> PillarDetectorConfig:

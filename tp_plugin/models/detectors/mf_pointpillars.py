@@ -12,7 +12,7 @@ from registry import Component
 from tp_plugin.registries import ENCODERS, MODELS
 
 from ..backbone import PointPillarsBackbone
-from ..encoder import PillarFeatureEncoder
+from ..encoder import DynamicPillarsConfig, PillarFeatureEncoder
 from ..head import AnchorFreeHead
 from ..pillars import SubsampleMode
 from .common import (
@@ -47,7 +47,8 @@ class MFPointPillarsConfig(PillarDetectorConfig):
     """Multi-frame PointPillars: encoder point_dims must be 5 (the time-lag column)."""
 
     num_scans: int = Field(3, ge=2, description="key scan + past scans aggregated per sample")
-    encoder: Component[ENCODERS] = {"type": "dynamic_pillars", "point_dims": 5}
+    encoder: Component[DynamicPillarsConfig, ENCODERS] = Field(default={"type": "dynamic_pillars", "point_dims": 5},
+                                                               validate_default=True)
 
     @model_validator(mode="after")
     def _check_inputs(self) -> MFPointPillarsConfig:

@@ -36,7 +36,15 @@ from ..encoder import PillarFeatureEncoder
 from ..head import AnchorFreeHead, HeadOutput
 from ..inputs import scan_points
 from ..memory import ConvGRU
-from ..motion import BilinearWarp, ConvMotion, NoWarp, check_transform6, identity_transform6, make_ego_map
+from ..motion import (
+    BilinearWarp,
+    ConvMotion,
+    ConvMotionConfig,
+    NoWarp,
+    check_transform6,
+    identity_transform6,
+    make_ego_map,
+)
 from ..occupancy import AuxOccupancyHead, aux_occupancy_loss, previous_occupancy_target
 from ..pillars import SubsampleMode, collate, prepare_points
 from ..protocol import SequenceBatch, StateKind, TrainOutput
@@ -115,6 +123,8 @@ class TimePillarsDense(nn.Module):
 
 class TimePillars(PillarGeometry, nn.Module):
     """Recurrent pillar detector. Streaming: `step`; whole sequences: `forward` / `forward_train`."""
+
+    dense: TimePillarsDense
 
     def __init__(self, encoder: PillarFeatureEncoder, dense: TimePillarsDense, n_points: int = 200_000,
                  num_scans: int = 3, aux_head: AuxOccupancyHead | None = None,
@@ -251,19 +261,20 @@ class TimePillars(PillarGeometry, nn.Module):
             with torch.no_grad():  # one scan at a time: the warm-up's peak memory is one pass, whatever k
                 for t in range(warm):
                     state = self._recur_all(points[t:t + 1], masks[t:t + 1], steps[t:t + 1], state, b)[0][-1]
-        aux = with_aux and self.aux_head is not None and torch.is_grad_enabled()  # inference: no aux work
-        hiddens, compensated = self._recur_all(points[warm:], masks[warm:], steps[warm:], state, b, aux)
+        aux_head = self.aux_head if with_aux and torch.is_grad_enabled() else None  # inference: no aux work
+        hiddens, compensated = self._recur_all(points[warm:], masks[warm:], steps[warm:], state, b,
+                                               aux_head is not None)
         decoded = self.dense.decode(torch.cat(hiddens))
         heads = tuple(HeadOutput(c, x) for c, x in zip(decoded.cls_logits.split(b), decoded.box.split(b),
                                                        strict=True))
         logits, targets = [], []
-        for j, comp in compensated:
-            t = warm + j
-            if t == 0:  # compensated from a given state: no previous scan here to supervise it
+        for j, comp in compensated:  # empty without the aux head
+            t, step = warm + j, steps[warm + j]
+            if t == 0 or aux_head is None:  # t == 0: compensated from a given state, no previous scan to supervise
                 continue
-            logits.append(self.aux_head(comp))
+            logits.append(aux_head(comp))
             targets.append(previous_occupancy_target(points[t - 1], masks[t - 1],
-                                                     identity_transform6(b) if steps[t] is None else steps[t],
+                                                     identity_transform6(b) if step is None else step,
                                                      self.grid, self.memory_grid))
         return TrainOutput(heads, tuple(logits), tuple(targets), hiddens[-1])
 
@@ -379,7 +390,7 @@ def build_timepillars(cfg: TimePillarsConfig) -> TimePillars:
     motion = MOTION.build(cfg.motion)
     dense = TimePillarsDense(backbone, head, memory, motion, cfg.memory_placement, encoder.out_channels)
     aux = None
-    if isinstance(motion, ConvMotion) and cfg.motion.aux_head:
+    if isinstance(motion, ConvMotion) and isinstance(cfg.motion, ConvMotionConfig) and cfg.motion.aux_head:
         aux = AuxOccupancyHead(memory.hidden_channels, cfg.motion.aux_channels)
     return TimePillars(encoder, dense, n_points=cfg.n_points, num_scans=cfg.num_scans, aux_head=aux,
                        subsample=cfg.subsample)

@@ -11,7 +11,9 @@ from tp_plugin.data.types import BevGrid
 from tp_plugin.registries import HEADS, MEMORY, MODELS, MOTION
 
 from ..backbone import output_stride
-from ..motion import MAX_SHIFT_CELLS, check_legacy_motion, required_shift_cells
+from ..head import AnchorFreeHeadConfig
+from ..memory import ConvGRUConfig
+from ..motion import MAX_SHIFT_CELLS, ConvMotionConfig, MotionConfig, check_legacy_motion, required_shift_cells
 from ..shift_warp import dla_chunk_channels
 from .common import (
     LITE_120M_CHANNELS,
@@ -38,9 +40,10 @@ class TimePillarsConfig(PillarDetectorConfig):
 
     num_scans: int = Field(3, ge=1, le=20, description="scans per training/eval sample; the preprocessing window")
     memory_placement: Literal["after_backbone", "before_backbone"] = "after_backbone"
-    memory: Component[MEMORY] = {"type": "convgru"}
-    motion: Component[MOTION] = {"type": "conv"}
-    head: Component[HEADS] = {"type": "anchor_free_head", "in_channels": 64}
+    memory: Component[ConvGRUConfig, MEMORY] = Field(default={"type": "convgru"}, validate_default=True)
+    motion: Component[MotionConfig, MOTION] = Field(default={"type": "conv"}, validate_default=True)
+    head: Component[AnchorFreeHeadConfig, HEADS] = Field(default={"type": "anchor_free_head", "in_channels": 64},
+                                                         validate_default=True)
 
     @model_validator(mode="after")
     def _check_memory(self) -> TimePillarsConfig:
@@ -63,7 +66,7 @@ class TimePillarsConfig(PillarDetectorConfig):
         grid = self.memory_grid
         check_legacy_motion(self.motion, grid, self.num_scans)
         motion_type = self.motion.type_name
-        if motion_type == "conv":
+        if motion_type == "conv" and isinstance(self.motion, ConvMotionConfig):  # "conv" builds from this class
             need = required_shift_cells(grid)
             where = (f"the memory grid of {grid.nx} x {grid.ny} cells (x_range {tuple(grid.x_range)}, y_range "
                      f"{tuple(grid.y_range)}, {grid.cell_size} m cells)")

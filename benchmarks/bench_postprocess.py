@@ -1,6 +1,11 @@
 """Benchmark of decode + rotated NMS at the evaluation score floor (0.05): before vs after, time and mAP.
 
     .venv/bin/python benchmarks/bench_postprocess.py [--frames 12] [--repeats 3] [--baseline-rev 8b57ac3]
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_postprocess.py --real --frames 60 --baseline-rev 7aa1680
+
+--real times the same on trained head maps instead: the shipped TimePillars and PointPillars
+lite-120m weights on the synthetic world's test frames (as `tp eval` runs them), with the candidate
+count above the floor and the mAP of before and after.
 
 Head maps are painted from the ground-truth boxes of the synthetic world's val split, as a trained
 anchor-free head would output them: per object an oriented Gaussian blob of class probability
@@ -249,14 +254,94 @@ def run_case(frames: list, case: Case, before: Callable[..., list[Boxes]], repea
     return result
 
 
+REAL_WEIGHTS = ("timepillars-lite-120m-synth-v1", "pointpillars-lite-120m-synth-v1")
+
+
+def real_heads(weights: str, frames: list) -> tuple[list[tuple[torch.Tensor, torch.Tensor]], BevGrid, float]:
+    """The head maps of each frame from shipped weights, as evaluation runs the model, and the forward s/frame."""
+    from tp_plugin.eval.inference import keyframe_heads
+    from tp_plugin.models.pretrained import build_model, get_weights
+
+    model = build_model(get_weights(weights).model, weights=weights)
+    model.eval()
+    heads = []
+    t0 = time.perf_counter()
+    for frame in frames:  # one frame per forward; a hidden-state model streams its past scans first
+        out = keyframe_heads(model, [frame])
+        heads.append((out.cls_logits, out.box))
+    return heads, model.head_grid, (time.perf_counter() - t0) / max(1, len(frames))
+
+
+def run_real(weights: str, frames: list, before: Callable[..., list[Boxes]], repeats: int) -> dict[str, float]:
+    """Decode + NMS on a trained model's head maps: before vs after, interleaved per frame, and the mAPs."""
+    from tp_plugin.postprocess.decode import decode_head_maps
+
+    heads, grid, forward_s = real_heads(weights, frames)
+    config = PostprocessConfig(score_threshold=SCORE_FLOOR)
+    methods = {"before": before, "after": lambda c, b, g: postprocess(c, b, g, config)}
+    gt = {f.frame_id or f"{k:06d}": f.boxes for k, f in enumerate(frames)}
+    pred: dict[str, dict[str, Boxes]] = {name: {} for name in methods}
+    best = {name: [np.inf] * len(frames) for name in methods}
+    candidates = []
+    for k, ((cls, box), key) in enumerate(zip(heads, gt, strict=True)):
+        candidates.append(len(decode_head_maps(cls, box, grid, SCORE_FLOOR)[0]))  # no cap
+        for _ in range(repeats):  # interleaved; the minimum is the run least disturbed by other jobs
+            for name, fn in methods.items():
+                t0 = time.perf_counter()
+                pred[name][key] = fn(cls, box, grid)[0]
+                best[name][k] = min(best[name][k], time.perf_counter() - t0)
+    cap = PostprocessConfig().max_candidates or 0
+    result: dict[str, float] = {f"{name}_ms": 1e3 * float(np.median(t)) for name, t in best.items()}
+    result.update(forward_ms=1e3 * forward_s, cand_median=float(np.median(candidates)),
+                  cand_max=float(max(candidates)), cap_hits=float(sum(c > cap for c in candidates)),
+                  identical=float(all(same_boxes(pred["before"][k], pred["after"][k]) for k in gt)))
+    for name in methods:
+        result[f"map_{name}"] = evaluate(gt, pred[name]).map
+    return result
+
+
+def main_real(args: argparse.Namespace) -> None:
+    """--real: shipped weights on synthetic test frames (what `tp eval` scores), one markdown table."""
+    ds = DATASETS.build({"type": "synthetic", "split": "test", "num_frames": args.frames})
+    frames = [ds[i] for i in range(len(ds))]
+    before = load_baseline(args.baseline_rev)
+    rows = []
+    for weights in REAL_WEIGHTS:
+        r = run_real(weights, frames, before, args.repeats)
+        same = "identical boxes" if r["identical"] else "DIFFERENT boxes"
+        rows.append(f"| {weights} | {r['cand_median']:.0f} (max {r['cand_max']:.0f}) | {r['cap_hits']:.0f} "
+                    f"| {r['forward_ms']:.0f} | {r['before_ms']:.1f} | {r['after_ms']:.1f} "
+                    f"| {r['before_ms'] / r['after_ms']:.2f}x | {r['map_before']:.4f} "
+                    f"| {r['map_after'] - r['map_before']:+.4f} ({same}) |")
+        print(f"done: {weights}", file=sys.stderr, flush=True)
+    command = ".venv/bin/python benchmarks/bench_postprocess.py " + " ".join(sys.argv[1:])
+    print(f"Command: `OMP_NUM_THREADS=1 {command.strip()}`. Machine: {platform.machine()}, {os.cpu_count()} "
+          f"visible cores, possibly shared with other jobs (load average {os.getloadavg()[0]:.1f} at the end), "
+          f"torch {torch.__version__}, numpy {np.__version__}, 1 torch thread. Synthetic test split, "
+          f"{len(frames)} frames, head maps from the shipped weights (one forward per frame, past scans "
+          f"streamed as in evaluation), score floor {SCORE_FLOOR}, evaluation's PostprocessConfig. Per-frame "
+          f"time = the minimum of {args.repeats} interleaved runs of decode + NMS, then the median over frames; "
+          f"before = `postprocess()` at {args.baseline_rev}, after = this tree's. Candidates = cells above "
+          "the floor before the 4,096 cap; cap hits = frames with more.\n")
+    print("| weights | candidates / frame, median | cap hits | forward (ms/frame) | before (ms/frame) "
+          "| after (ms/frame) | speed-up | mAP before | after: mAP diff |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+    print("\n".join(rows))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=12, help="val frames per case")
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per frame and method")
     parser.add_argument("--baseline-rev", default="8b57ac3", help="git revision of the 'before' code")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--real", action="store_true",
+                        help="head maps of the shipped weights on synthetic test frames instead of painted ones")
     args = parser.parse_args()
     torch.set_num_threads(1)
+    if args.real:
+        main_real(args)
+        return
     ds = DATASETS.build({**DATASETS.preset_config("synthetic", "fast"), "split": "val"})
     frames = [ds[i] for i in range(args.frames)]
     before = load_baseline(args.baseline_rev)

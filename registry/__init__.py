@@ -10,7 +10,7 @@ from .errors import (
     UnknownEntryError,
 )
 from .plugins import PluginInfo
-from .registry import Entry, Registry
+from .registry import Entry, LazyBuilder, Registry
 
 __all__ = [
     "Component",
@@ -19,6 +19,7 @@ __all__ = [
     "ContractError",
     "DuplicateEntryError",
     "Entry",
+    "LazyBuilder",
     "PluginInfo",
     "PluginLoadError",
     "Registry",

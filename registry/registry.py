@@ -63,6 +63,46 @@ class Entry:
         return cls(name=name, builder=builder, config=config, **meta)
 
 
+class LazyBuilder:
+    """A builder named by "module:qualname", imported on its first call (a built-in's torch module).
+
+    It answers to the builder's `__module__` and `__qualname__`, so an entry that holds it names the
+    same origin and source as the real builder; when the module is imported it registers the real
+    builder, which takes the entry's place (`Registry.add`).
+    """
+
+    def __init__(self, target: str, doc: str = "") -> None:
+        module, _, qualname = target.partition(":")
+        if not module or not qualname:
+            raise RegistryError(f"a lazy builder needs 'module:qualname', got {target!r}")
+        self.target = target
+        self.__module__ = module
+        self.__qualname__ = qualname
+        self.__name__ = qualname.rsplit(".", 1)[-1]
+        self.__doc__ = doc
+
+    def resolve(self) -> Callable[..., Any]:
+        """The real builder (imports its module); a RegistryError naming it if it cannot be imported."""
+        try:
+            obj: Any = importlib.import_module(self.__module__)
+            for part in self.__qualname__.split("."):
+                obj = getattr(obj, part)
+        except (ImportError, AttributeError) as exc:
+            raise RegistryError(f"the builder {self.target!r} cannot be loaded: {type(exc).__name__}: {exc}") from exc
+        return typing.cast(Callable[..., Any], obj)
+
+    def __call__(self, cfg: Any) -> Any:
+        return self.resolve()(cfg)
+
+    def __repr__(self) -> str:
+        return f"LazyBuilder({self.target!r})"
+
+
+def _stands_for(lazy: Entry, real: Entry) -> bool:
+    """Whether the lazy entry `lazy` is a placeholder of `real`: the same builder origin and config."""
+    return isinstance(lazy.builder, LazyBuilder) and lazy.origin == real.origin and lazy.config is real.config
+
+
 class Registry:
     """Named entries of one kind (models, backbones, ...). Nothing is imported from config strings.
 
@@ -138,16 +178,37 @@ class Registry:
 
         return decorator
 
+    def register_lazy(
+        self,
+        name: str,
+        target: str,
+        *,
+        config: type[ConfigModel],
+        summary: str = "",
+        presets: Mapping[str, Mapping[str, Any]] | None = None,
+    ) -> None:
+        """Register the builder "module:qualname" without importing it (`LazyBuilder`): listing, showing
+        and validating need only `config`; the first build imports the module, whose registration of
+        the real builder (same origin and config) replaces this entry."""
+        self.add(Entry(name, LazyBuilder(target), config, summary, {k: dict(v) for k, v in (presets or {}).items()}))
+
     def add(self, entry: Entry, override: bool = False) -> None:
-        """Add an entry. The same builder and config again is a no-op; another object needs override."""
+        """Add an entry. The same builder and config again is a no-op; another object needs override.
+
+        A real builder replaces the lazy entry that stands for it (`register_lazy`), and a lazy entry
+        for a builder already registered is a no-op.
+        """
         old = self._entries.get(entry.name)
         if old is not None and not override:
             if old.builder is entry.builder and old.config is entry.config:
                 return
-            raise DuplicateEntryError(
-                f"{self.kind} {entry.name!r} is already registered by {old.origin}; "
-                f"{entry.origin} cannot take the name (pass override=True to replace it)"
-            )
+            if _stands_for(entry, old):
+                return
+            if not _stands_for(old, entry):
+                raise DuplicateEntryError(
+                    f"{self.kind} {entry.name!r} is already registered by {old.origin}; "
+                    f"{entry.origin} cannot take the name (pass override=True to replace it)"
+                )
         self._run_entry_check(entry)
         self._entries[entry.name] = entry
 

@@ -4,7 +4,9 @@ no module that fills them.
 Each registry names the package whose import registers its built-ins (`tp_plugin.models` for the
 model components, `tp_plugin.data` for the datasets) and imports it itself on its first lookup or
 listing, so `MODELS.build(...)` works without a set-up call; `load_builtins()` fills every registry
-at once. The MODELS contract checks are installed by tp_plugin.models (tp_plugin.models.protocol).
+at once. Neither imports torch: the built-in models and components are lazy entries
+(tp_plugin.models.catalog) whose first build imports their torch module. The MODELS contract checks
+are installed by tp_plugin.models.catalog (tp_plugin.models.protocol, imported when a check runs).
 Third-party models come through the entry-point group `tp_plugin.models` and are imported only when built.
 """
 
@@ -13,7 +15,7 @@ from __future__ import annotations
 from registry import Registry
 
 MODEL_BUILTINS = ("tp_plugin.models",)
-"""The package that registers the built-in models and their components (it imports torch)."""
+"""The package that registers the built-in models and their components (lazily: it imports no torch)."""
 DATASET_BUILTINS = ("tp_plugin.data",)
 """The package that registers the built-in datasets (torch-free)."""
 

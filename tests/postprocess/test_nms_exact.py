@@ -86,12 +86,26 @@ def test_equals_the_plain_greedy(kind: str, threshold: float) -> None:
     assert kept.tolist() == plain_greedy(kind, threshold).tolist()
 
 
-@pytest.mark.parametrize("block", [1, 7, 256, 10_000])
+@pytest.mark.parametrize("block", [1, 7, 128, 256, 10_000])
 def test_block_size_does_not_change_the_result(block: int, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(nms, "_BLOCK", block)
     for kind in ("blobs", "aligned_lattice"):
         bev, score = box_set(kind)
         assert nms_bev(bev, score, 0.2).tolist() == plain_greedy(kind, 0.2).tolist()
+
+
+@pytest.mark.parametrize("kind", ["blobs", "ties_and_duplicates", "degenerate"])
+def test_grid_without_packed_keys_gives_the_same_result(kind: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The near() path for grids whose (key, index) cannot be packed in int64 (filter after the gather)."""
+    init = nms.BoxGrid.__init__
+
+    def unpacked(self: nms.BoxGrid, *args: object, **kwargs: object) -> None:
+        init(self, *args, **kwargs)  # type: ignore[arg-type]
+        self._composite = None
+
+    monkeypatch.setattr(nms.BoxGrid, "__init__", unpacked)
+    bev, score = box_set(kind)
+    assert nms_bev(bev, score, 0.2).tolist() == plain_greedy(kind, 0.2).tolist()
 
 
 def test_threshold_ties_on_the_lattice_are_strict() -> None:

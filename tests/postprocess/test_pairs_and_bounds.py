@@ -100,6 +100,24 @@ def test_grid_queries_of_some_rows_in_any_order(name: str) -> None:
     assert np.all(np.diff([first[r] for r in q.tolist()]) >= 0)  # grouped by query, in the order asked
 
 
+@pytest.mark.parametrize("composite", [True, False])
+@pytest.mark.parametrize("name", CASES)
+def test_grid_later_alive_pairs_equal_the_definition(name: str, composite: bool) -> None:
+    """near(rows, later_alive): the touching pairs (q, j) with j > q and later_alive[j], nothing else."""
+    boxes = np.concatenate(case(name))
+    rng = np.random.default_rng(2)
+    alive = rng.uniform(size=len(boxes)) < 0.6
+    rows = np.sort(rng.permutation(len(boxes))[: len(boxes) // 2])
+    grid = BoxGrid(boxes)
+    if not composite:  # the path for keys too large to pack with the index
+        grid._composite = None
+    q, j = grid.near(rows, later_alive=alive)
+    wanted = set(rows.tolist())
+    expected = {(a, b) for a, b in brute_pairs(boxes, boxes) if a in wanted and b > a and alive[b]}
+    assert set(zip(q.tolist(), j.tolist(), strict=True)) == expected and len(q) == len(expected)
+    assert np.all(np.diff(q) >= 0)  # grouped by query, ascending like rows
+
+
 def test_grid_uses_many_cells_or_one() -> None:
     a, b = case("spread")
     assert BoxGrid(b, queries=a).span > 10  # many cells

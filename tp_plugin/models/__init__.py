@@ -3,17 +3,14 @@
 Importing this package registers every built-in component and model (tp_plugin.registries, whose
 registries import it on their first lookup): ENCODERS dynamic_pillars, BACKBONES
 pointpillars_backbone, HEADS anchor_free_head, MEMORY, MOTION and the MODELS in
-tp_plugin.models.detectors. First it installs the MODELS contract checks (tp_plugin.models.protocol),
-so every model, built-in or plugin, is checked from its registration on.
+tp_plugin.models.detectors. It imports no torch: the entries are lazy (tp_plugin.models.catalog), with the
+torch-free configs and presets of the `*_config` modules, so listing and showing them needs no torch;
+an entry's first build imports its module. The catalog installs the MODELS contract checks
+(tp_plugin.models.protocol) first, so every model, built-in or plugin, is checked from its registration on.
 """
 
-from tp_plugin.registries import MODELS
+from tp_plugin._lazy import lazy_exports
 
-from .protocol import check_detector, check_detector_entry
+from . import catalog  # noqa: F401  (registration side effects)
 
-MODELS.set_checks(check_entry=check_detector_entry, check_built=check_detector)
-
-from . import backbone, detectors, encoder, head, memory, motion  # noqa: E402, F401  (registration side effects)
-from .head import HeadOutput  # noqa: E402
-
-__all__ = ["HeadOutput"]
+__getattr__, __all__ = lazy_exports(__name__, {"HeadOutput": "head"})

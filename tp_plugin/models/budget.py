@@ -70,7 +70,7 @@ def canvas_problem(grid: Any, channels: int) -> str | None:
 
 def detector_problems(cfg: Any) -> list[str]:
     """Why a PillarDetectorConfig's activations do not fit one tensor each: the grid first, then n_points."""
-    from .pillars import decorated_feature_count
+    from .sampling import decorated_feature_count
 
     enc, bb, n = cfg.encoder, cfg.backbone, cfg.n_points
     grid = enc.grid

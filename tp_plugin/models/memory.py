@@ -13,11 +13,11 @@ all DLA-friendly; the kernel is odd and at most 31 (DLA: kernel <= 32, padding <
 from __future__ import annotations
 
 import torch
-from pydantic import Field, field_validator
 from torch import nn
 
-from registry import ConfigModel
 from tp_plugin.registries import MEMORY
+
+from .memory_config import ConvGRUConfig, check_kernel
 
 
 class ConvGRU(nn.Module):
@@ -52,26 +52,6 @@ class ConvGRU(nn.Module):
         r, z = rz[:, : self.hidden_channels], rz[:, self.hidden_channels :]
         cand = torch.tanh(self.candidate(torch.cat([r * h, x], dim=1)))  # Eq. 2
         return (1 - z) * h + z * cand  # Eq. 3
-
-
-def check_kernel(kernel_size: int) -> None:
-    """ValueError unless the kernel is odd and in [1, 31] (same padding, DLA kernel and padding limits)."""
-    if kernel_size < 1 or kernel_size > 31 or kernel_size % 2 == 0:
-        raise ValueError(f"kernel_size must be odd and in [1, 31], got {kernel_size}")
-
-
-class ConvGRUConfig(ConfigModel):
-    """Widths and kernel of the ConvGRU. `input_channels` is what the model feeds it (its projection)."""
-
-    input_channels: int = Field(64, ge=1, description="channels of x(t), the projected backbone output")
-    hidden_channels: int = Field(64, ge=1, description="channels of the hidden state h")
-    kernel_size: int = Field(3, description="odd, 1..31; the same for the gate and candidate convs")
-
-    @field_validator("kernel_size")
-    @classmethod
-    def _odd_kernel(cls, value: int) -> int:
-        check_kernel(value)
-        return value
 
 
 @MEMORY.register("convgru", config=ConvGRUConfig,

@@ -19,7 +19,7 @@ cap on points per pillar and none on pillars.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Literal, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -27,11 +27,11 @@ from torch import nn
 
 from tp_plugin.data.types import BevGrid
 
+from .sampling import SubsampleMode, decorated_feature_count
+
 BASE_POINT_COLUMNS = ("x", "y", "z", "intensity")
 """The first four point columns every model takes; multi-frame models append a time-lag column."""
 
-SubsampleMode = Literal["random", "range_aware"]
-"""How a cloud above N_t is thinned: uniformly, or near points first (see `range_aware_keep`)."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -192,11 +192,6 @@ def point_columns(point_dims: int) -> tuple[str, ...]:
     """Names of the input point columns: x, y, z, intensity, then time_lag (5) or extra_k."""
     extra = ["time_lag"] if point_dims == 5 else [f"extra_{k}" for k in range(point_dims - 4)]
     return BASE_POINT_COLUMNS + tuple(extra)
-
-
-def decorated_feature_count(point_dims: int, center_z: bool) -> int:
-    """Raw columns + offsets to the pillar centre (x, y[, z]) + offsets to the pillar mean (x, y, z)."""
-    return point_dims + (3 if center_z else 2) + 3
 
 
 class DynamicPillarizer(nn.Module):

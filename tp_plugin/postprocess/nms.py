@@ -6,9 +6,11 @@ rotated_iou_pairs, computed with far fewer clippings:
 
 - only boxes whose circumscribed circles touch are paired (rotated_iou.BoxGrid, a uniform grid);
 - a pair is only formed where the greedy needs it: from a box still alive to a later box still
-  alive. Boxes are resolved in blocks of consecutive ranks with one vectorised step per block:
-  the pairs inside the block and those from the previous block's kept boxes to later boxes, so
-  the many duplicates that an early box suppresses never look for their own neighbours;
+  alive (BoxGrid.near with later_alive reads only the later boxes of each cell and drops the
+  suppressed ones before the circle test). Boxes are resolved in blocks of consecutive ranks
+  with one vectorised step per block: the pairs inside the block and those from the previous
+  block's kept boxes to later boxes, so the many duplicates that an early box suppresses never
+  look for their own neighbours;
 - a pair is only clipped where its cheap iou_bounds leave the threshold between them.
 """
 
@@ -19,7 +21,7 @@ import numpy as np
 from tp_plugin.data.types import Boxes
 from tp_plugin.postprocess.rotated_iou import BoxGrid, bev_boxes, iou_bounds, rotated_iou_pairs
 
-_BLOCK = 256  # ranks resolved together: fewer numpy calls vs pairs from boxes the block suppresses
+_BLOCK = 128  # ranks resolved together: fewer numpy calls vs pairs from boxes the block suppresses
 # A pair is decided by its bounds only when they clear the threshold by this much: far above the
 # rounding of the bounds and the error of the clipping (< 1e-9 against shapely, tests/postprocess),
 # so the decision is the one the clipped IoU would give.
@@ -47,9 +49,8 @@ def nms_bev(bev: np.ndarray, scores: np.ndarray, iou_threshold: float) -> np.nda
     for lo in range(0, n, _BLOCK):
         hi = min(n, lo + _BLOCK)
         outer = kept[s_prev] & ~suppressed[d_prev]
-        s, d = grid.near(lo + np.flatnonzero(~suppressed[lo:hi]))  # grouped by s, ascending
-        later = (d > s) & ~suppressed[d]
-        s, d = s[later], d[later]
+        # Pairs to later boxes still alive, grouped by s, ascending.
+        s, d = grid.near(lo + np.flatnonzero(~suppressed[lo:hi]), later_alive=~suppressed)
         inner = d < hi
         s_all = np.concatenate([s_prev[outer], s[inner]])
         d_all = np.concatenate([d_prev[outer], d[inner]])

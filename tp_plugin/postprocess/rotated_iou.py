@@ -180,14 +180,33 @@ class BoxGrid:
         self._query_keys = keys[len(self.boxes):]
         self._order = np.argsort(keys[:len(self.boxes)], kind="stable")
         self._sorted = keys[:len(self.boxes)][self._order]
+        # For near(later_alive=...): (key, index) as one ascending int64, where it cannot overflow.
+        n = max(1, len(self.boxes))
+        top = (int(self._sorted[-1]) if n > 1 else 0) + self.span + 2  # the largest cell key near() asks for
+        self._composite = self._sorted * n + self._order if queries is None and top < 2**62 // n else None
 
-    def near(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Touching pairs (q, j) of queries[rows] and boxes, grouped by q in the order of rows."""
+    def near(self, rows: np.ndarray, later_alive: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Touching pairs (q, j) of queries[rows] and boxes, grouped by q in the order of rows.
+
+        later_alive (bool, one per box) keeps only the pairs with j > q and later_alive[j], tested
+        before the circle test (the pairs greedy NMS over the boxes themselves still needs).
+        """
         rows = np.asarray(rows, dtype=np.int64)
-        columns = self._query_keys[rows, None] + self.span * np.array([-1, 0, 1])  # (K, 3)
-        starts = np.searchsorted(self._sorted, columns - 1, "left").ravel()
-        count = np.searchsorted(self._sorted, columns + 1, "right").ravel() - starts
-        owners = np.repeat(rows, 3)
+        if later_alive is not None and self._composite is not None:
+            # Cells one by one: within a cell the boxes are in index order, so j > q is one range.
+            n = len(self.boxes)
+            cells = self._query_keys[rows, None] + (self.span * np.array([-1, 0, 1])[:, None]
+                                                    + np.array([-1, 0, 1])).ravel()  # (K, 9)
+            starts = np.searchsorted(self._composite, cells * n + rows[:, None], "right").ravel()
+            count = np.maximum(np.searchsorted(self._composite, (cells + 1) * n, "left").ravel() - starts, 0)
+            owners = np.repeat(rows, 9)
+            packed = True
+        else:
+            columns = self._query_keys[rows, None] + self.span * np.array([-1, 0, 1])  # (K, 3)
+            starts = np.searchsorted(self._sorted, columns - 1, "left").ravel()
+            count = np.searchsorted(self._sorted, columns + 1, "right").ravel() - starts
+            owners = np.repeat(rows, 3)
+            packed = False
         ends = np.cumsum(count)
         cuts = np.searchsorted(ends, np.arange(_CHUNK, ends[-1] if len(ends) else 0, _CHUNK), "right")
         found_q, found_j = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
@@ -195,6 +214,9 @@ class BoxGrid:
             cnt = count[k0:k1]
             q = np.repeat(owners[k0:k1], cnt)
             j = self._order[np.arange(len(q)) + np.repeat(starts[k0:k1] - (np.cumsum(cnt) - cnt), cnt)]
+            if later_alive is not None:
+                wanted = later_alive[j] if packed else (j > q) & later_alive[j]  # packed: j > q already
+                q, j = q[wanted], j[wanted]
             hit = _touching(*(v[q] for v in self._q), *(v[j] for v in self._b))
             found_q.append(q[hit])
             found_j.append(j[hit])

@@ -1,19 +1,20 @@
-"""Registered detectors. Importing this package registers them with tp_plugin.registries.MODELS."""
+"""Registered detectors (tp_plugin.models.catalog registers them with tp_plugin.registries.MODELS).
 
-from .common import DenseDetector, PillarDetector, PillarDetectorConfig
-from .mf_pointpillars import MFPointPillars, MFPointPillarsConfig
-from .pointpillars import PointPillars, PointPillarsConfig
-from .timepillars import TimePillars, TimePillarsConfig, TimePillarsDense
+The names below are imported from their modules on first access, so importing a torch-free module of
+this package (the `*_config` modules) imports no torch.
+"""
 
-__all__ = [
-    "DenseDetector",
-    "MFPointPillars",
-    "MFPointPillarsConfig",
-    "PillarDetector",
-    "PillarDetectorConfig",
-    "PointPillars",
-    "PointPillarsConfig",
-    "TimePillars",
-    "TimePillarsConfig",
-    "TimePillarsDense",
-]
+from tp_plugin._lazy import lazy_exports
+
+__getattr__, __all__ = lazy_exports(__name__, {
+    "DenseDetector": "common",
+    "MFPointPillars": "mf_pointpillars",
+    "MFPointPillarsConfig": "mf_pointpillars_config",
+    "PillarDetector": "common",
+    "PillarDetectorConfig": "common_config",
+    "PointPillars": "pointpillars",
+    "PointPillarsConfig": "pointpillars_config",
+    "TimePillars": "timepillars",
+    "TimePillarsConfig": "timepillars_config",
+    "TimePillarsDense": "timepillars",
+})

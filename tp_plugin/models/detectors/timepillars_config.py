@@ -10,12 +10,12 @@ from registry import Component
 from tp_plugin.data.types import BevGrid
 from tp_plugin.registries import HEADS, MEMORY, MODELS, MOTION
 
-from ..backbone import output_stride
-from ..head import AnchorFreeHeadConfig
-from ..memory import ConvGRUConfig
-from ..motion import MAX_SHIFT_CELLS, ConvMotionConfig, MotionConfig, check_legacy_motion, required_shift_cells
-from ..shift_warp import dla_chunk_channels
-from .common import (
+from ..backbone_config import output_stride
+from ..head_config import AnchorFreeHeadConfig
+from ..memory_config import ConvGRUConfig
+from ..motion_config import MAX_SHIFT_CELLS, ConvMotionConfig, MotionConfig, check_legacy_motion, required_shift_cells
+from ..shift_plan import dla_chunk_channels
+from .common_config import (
     LITE_120M_CHANNELS,
     LITE_120M_GRID,
     LITE_120M_STRIDES,

@@ -177,6 +177,7 @@ def _zod_indices(dataset: Any, frame_ids: list[str] | None, count: int, split: s
 def _write(out: Path, frames: Iterator[Any], description: dict[str, Any], args: argparse.Namespace, noun: str,
            total: int) -> dict[str, Any]:
     """write_drive with a line per frame unless --quiet, and one-line errors."""
+    from tp_plugin.atomic import DestinationError
     from tp_plugin.data.drive_writer import write_drive
 
     def progress(k: int, frame: Any) -> None:
@@ -187,16 +188,21 @@ def _write(out: Path, frames: Iterator[Any], description: dict[str, Any], args: 
 
     try:
         return write_drive(out, frames, description, progress)
+    except DestinationError as exc:  # the folder changed since the check
+        raise CLIError(f"--out: {exc}") from None
     except OSError as exc:
         raise CLIError(f"--out: cannot write {out} ({exc.strerror or exc})") from None
 
 
 def _check_new_folder(out: Path, flag: str) -> Path:
     """`out` if it can become the drive folder: absent or an empty folder, in an existing folder."""
-    if out.exists() and not out.is_dir():
-        raise CLIError(f"{flag}: {out} exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()):
-        raise CLIError(f"{flag}: {out} is not empty; name a new or empty folder")
+    from tp_plugin.atomic import DestinationError
+    from tp_plugin.data.drive_writer import check_new_folder
+
+    try:
+        check_new_folder(out)
+    except DestinationError as exc:
+        raise CLIError(f"{flag}: {exc}") from None
     if not out.absolute().parent.is_dir():
         raise CLIError(f"{flag}: folder {out.absolute().parent} does not exist")
     return out

@@ -7,20 +7,20 @@
                              detections), ignore flags included; a keyframe with no box is a frame-only line
     OUT/drive.json           what was written (the caller's description plus the totals)
 
-The folder is built next to OUT and renamed into place at the end, so OUT is complete or absent.
+The folder is built next to OUT and renamed into place at the end (tp_plugin.atomic.StagedDir), so OUT
+is complete or absent.
 """
 
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import tempfile
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
+
+from tp_plugin.atomic import DestinationError, StagedDir
 
 from .types import Boxes, Scan
 
@@ -49,14 +49,14 @@ def write_drive(out: Path, frames: Iterable[DriveFrame], description: dict[str, 
                 progress: Callable[[int, DriveFrame], None] | None = None) -> dict[str, Any]:
     """Write `frames` as the drive folder `out` (see the module docstring); returns drive.json's data.
 
-    Within a frame, scan timestamps keep their spacing (`scan.timestamp` differences). Raises OSError
-    when `out` cannot be written; nothing is left behind then.
+    Within a frame, scan timestamps keep their spacing (`scan.timestamp` differences). Raises
+    DestinationError when `out` is a file or a non-empty folder, OSError when it cannot be written;
+    nothing is left behind then.
     """
     from tp_plugin.eval.jsonl import write_boxes_jsonl
 
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.absolute().parent))
-    try:
-        os.chmod(tmp, 0o777 & ~_umask())
+    staged = StagedDir(out, check=check_new_folder)
+    with staged as tmp:
         poses, truth, totals = [], {}, {"scans": 0, "points": 0}
         for k, frame in enumerate(frames):
             if frame.frame_id in truth:
@@ -78,14 +78,13 @@ def write_drive(out: Path, frames: Iterable[DriveFrame], description: dict[str, 
                 "ignored": sum(int(b.ignore.sum()) for b in truth.values()), "scene_spacing_s": SCENE_SPACING_S,
                 "keyframes": list(truth), "files": {"poses": POSES_FILE, "ground_truth": GT_FILE}}
         (tmp / DRIVE_FILE).write_text(json.dumps(info, indent=2) + "\n", encoding="utf-8")
-        os.replace(tmp, out)  # an empty `out` folder is replaced; a non-empty one raises OSError
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+        staged.publish()
     return info
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
+def check_new_folder(out: Path) -> None:
+    """Raise DestinationError unless `out` is absent or an empty folder (a drive is never overwritten)."""
+    if out.exists() and not out.is_dir():
+        raise DestinationError(f"{out} exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()):
+        raise DestinationError(f"{out} is not empty; name a new or empty folder")

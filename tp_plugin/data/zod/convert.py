@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -30,8 +30,9 @@ class ObjectCounts:
     by_class: dict[str, int] = field(default_factory=dict)  # ZOD superclass -> objects seen
 
     def add(self, other: ObjectCounts) -> None:
-        for name in ("positive", "unclear", "ignore_regions", "dropped", "no_3d_box", "out_of_range"):
-            setattr(self, name, getattr(self, name) + getattr(other, name))
+        for f in fields(self):
+            if f.name != "by_class":
+                setattr(self, f.name, getattr(self, f.name) + getattr(other, f.name))
         for key, value in other.by_class.items():
             self.by_class[key] = self.by_class.get(key, 0) + value
 

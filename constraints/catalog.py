@@ -3,7 +3,8 @@
 The support tables (constraints/tables/*.json) name these ids in their limits; the table loader
 refuses an id that is not listed here. Families: MOD (model validity), OPS (op placement),
 LIM (attribute and shape limits of one layer), SHP (tensor shapes), POL (mission policy),
-PRT (the DLA/GPU partition: loadables and transitions with GPU fallback, the DLA share gate).
+PRT (the DLA/GPU partition: loadables and transitions with GPU fallback, the DLA share gate),
+QNT (INT8 rules of quantized graphs, i.e. graphs that hold QuantizeLinear/DequantizeLinear nodes).
 """
 
 from __future__ import annotations
@@ -65,11 +66,19 @@ _RULES = (
     Rule("PRT001", "loadable-limit", "more DLA subgraphs (loadables) than one DLA core can hold"),
     Rule("PRT002", "transitions", "DLA <-> GPU transitions of the estimated partition"),
     Rule("PRT003", "dla-share", "the share of compute nodes on the DLA is below --min-dla-fraction"),
+    Rule("QNT001", "qdq-type", "a Q/DQ of a type other than signed INT8 (INT32 only for a bias) on the DLA"),
+    Rule("QNT002", "qdq-zero-point", "a Q/DQ with a non-zero zero point (asymmetric quantization) on the DLA"),
+    Rule("QNT003", "qdq-per-channel", "a per-channel Q/DQ scale other than on a Conv/ConvTranspose weight or bias"),
+    Rule("QNT004", "int8-concat-range", "INT8 Concat: the inputs and the output do not share one scale"),
+    Rule("QNT005", "int8-eltwise-range", "INT8 element-wise op: the activation inputs do not share one scale"),
+    Rule("QNT006", "int8-pool-range", "INT8 pooling: the input and output scales differ"),
+    Rule("QNT007", "int8-fp16-layers", "layers that run in FP16 inside an INT8 build (one finding per graph)"),
+    Rule("QNT008", "int8-unquantized-input", "a range-checked layer with no Q/DQ on an input or its output"),
 )
 
 RULES: dict[str, Rule] = {rule.id: rule for rule in _RULES}
 
-FAMILIES: tuple[str, ...] = ("MOD", "OPS", "LIM", "SHP", "POL", "PRT")
+FAMILIES: tuple[str, ...] = ("MOD", "OPS", "LIM", "SHP", "POL", "PRT", "QNT")
 
 
 def rule_matches(rule_id: str, patterns: tuple[str, ...]) -> bool:

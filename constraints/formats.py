@@ -46,7 +46,14 @@ def finding_row(finding: Finding) -> str:
         parts.append(f"hint: {finding.hint}")
     if finding.sources:
         parts.append(f"[{', '.join(finding.sources)}]")
-    return " | ".join(parts)
+    return one_line(" | ".join(parts))
+
+
+def one_line(text: str) -> str:
+    """`text` with line breaks and other control characters escaped (names in a broken graph may hold any byte)."""
+    if text.isprintable():
+        return text
+    return "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii") for c in text)
 
 
 def summary_line(report: Report) -> str:
@@ -59,6 +66,8 @@ def summary_line(report: Report) -> str:
             f"({place.dla} DLA, {place.gpu} GPU, {place.folded} folded)")
     if s.device == "dla":
         text += f", {100 * s.dla_share:.1f}% of compute nodes on DLA"
+    if s.quantization is not None:
+        text += f"; quantized: {s.quantization.qdq_pairs} Q/DQ pair(s)"
     if s.partition is not None:
         text += f"; partition: {s.partition.dla_subgraphs} DLA subgraph(s), {s.partition.transitions} transition(s)"
     if report.strict:

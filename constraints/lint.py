@@ -18,6 +18,7 @@ from constraints.graph_rules import (
 from constraints.loader import load_model, validate
 from constraints.node_rules import evaluate_nodes, module_path
 from constraints.partition import estimate_partition
+from constraints.quant import is_quantized, quant_findings, quantization_summary
 from constraints.report import SEVERITIES, Finding, LintSummary, Placement, Report, counts_of, verdict_of
 from constraints.targets import DEFAULT_TARGET, Target, load_target
 
@@ -62,6 +63,9 @@ def lint(
     findings += boundary_shape_findings(index, table)
     verdicts = evaluate_nodes(index, table, fallback)
     findings += verdicts.findings
+    quantized = is_quantized(index)
+    if quantized:  # explicit INT8 (Q/DQ): the QNT rules of the DLA targets
+        findings += quant_findings(index, table, verdicts.placement)
     if table.is_dla:
         cited = tuple(s for s in ("CL", "I-2318") if s in table.sources)
         for i in fused_attention(index):
@@ -112,7 +116,7 @@ def lint(
         dla_share=round(places.get("dla", 0) / compute, 4) if table.is_dla and compute else 0.0,
         relies_on_gpu_fallback=fallback and places.get("gpu", 0) > 0, min_dla_fraction=min_dla_fraction,
         external_data_bytes=int(loaded.external_bytes), op_types=dict(sorted(ops.items())), partition=partition,
-        verdict=verdict_of(counts, strict), **counts,
+        quantization=quantization_summary(index) if quantized else None, verdict=verdict_of(counts, strict), **counts,
     )
     return Report(model=loaded.name, target=table.name, findings=tuple(findings), summary=summary,
                   strict=strict, table_version=table.table_version)

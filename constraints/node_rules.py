@@ -19,6 +19,7 @@ from constraints.report import Finding, Severity
 from constraints.targets import OpSupport, Target
 
 POLICY_RULES = {"attention": "POL001", "recurrent": "POL002", "scatter": "POL003", "sparse": "POL004"}
+QDQ_OPS = frozenset({"QuantizeLinear", "DequantizeLinear"})
 ONNX_DOMAINS = ("ai.onnx.ml", "ai.onnx.preview.training", "ai.onnx.preview", "ai.onnx.training")
 DTYPE_NAMES = {1: "FLOAT", 2: "UINT8", 3: "INT8", 5: "INT16", 6: "INT32", 7: "INT64", 9: "BOOL",
                10: "FLOAT16", 11: "DOUBLE", 16: "BFLOAT16"}
@@ -97,6 +98,11 @@ def evaluate_nodes(index: GraphIndex, target: Target, fallback: bool) -> NodeVer
                 emit.add(i, "OPS002", "error", f"{node.op_type}: {entry.reason}", hint=entry.hint,
                          sources=entry.sources)
             placement[i] = "folded"
+            continue
+        if target.is_dla and node.op_type in QDQ_OPS and entry.status in ("native", "unverified"):
+            # an accepted Q/DQ collapses into the INT8 scales of its neighbours: no layer of its own, so it
+            # neither counts as a compute node nor splits the partition; constraints/quant.py checks it
+            placement[i] = "passthrough"
             continue
         try:
             placement[i] = _place(emit, i, entry, target)

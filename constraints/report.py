@@ -88,13 +88,28 @@ class PartitionSummary(_Frozen):
     subgraphs: tuple[Subgraph, ...] = ()
 
 
+class Quantization(_Frozen):
+    """The Q/DQ nodes of a quantized graph (see constraints/quant.py).
+
+    `qdq_pairs` counts QuantizeLinear nodes whose output feeds a DequantizeLinear (activation
+    pairs); `constant_dequantize` counts DequantizeLinear nodes of constants (weights, biases).
+    """
+
+    quantize_nodes: int
+    dequantize_nodes: int
+    qdq_pairs: int
+    constant_dequantize: int
+
+
 class LintSummary(_Frozen):
     """What one lint run measured, and its counts and verdict (equal to the report's own).
 
     `dla_share` is the share of compute nodes (DLA + GPU) placed on the DLA (0.0 on a GPU
     target). `relies_on_gpu_fallback` is true when GPU fallback placed compute nodes on the GPU:
     the verdict then says nothing about those nodes. `partition` is set only with GPU fallback,
-    `min_dla_fraction` only when the run gated the DLA share (rule PRT003).
+    `min_dla_fraction` only when the run gated the DLA share (rule PRT003). `quantization` is set
+    only for a quantized graph (one that holds QuantizeLinear/DequantizeLinear nodes): the QNT
+    rules then ran on the DLA targets.
     """
 
     nodes: int
@@ -113,10 +128,16 @@ class LintSummary(_Frozen):
     external_data_bytes: int
     op_types: dict[str, int]
     partition: PartitionSummary | None = None
+    quantization: Quantization | None = None
     error: int
     warning: int
     info: int
     verdict: Literal["pass", "fail"]
+
+    @property
+    def quantized(self) -> bool:
+        """True for a graph with QuantizeLinear/DequantizeLinear nodes (explicit INT8)."""
+        return self.quantization is not None
 
     @property
     def compute_nodes(self) -> int:

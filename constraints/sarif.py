@@ -16,7 +16,8 @@ if TYPE_CHECKING:
 
 SARIF_SCHEMA = "https://json.schemastore.org/sarif-2.1.0.json"
 _LEVELS = {"error": "error", "warning": "warning", "info": "note"}
-_DEFAULT_LEVEL = {"MOD": "error", "OPS": "error", "LIM": "error", "SHP": "error", "POL": "error", "PRT": "note"}
+_DEFAULT_LEVEL = {"MOD": "error", "OPS": "error", "LIM": "error", "SHP": "error", "POL": "error", "PRT": "note",
+                  "QNT": "error"}
 
 
 def _artifact(model: str) -> dict[str, Any]:

@@ -1,6 +1,13 @@
-"""A generic, torch-free component registry validated by pydantic, with entry-point plugins."""
+"""A generic, torch-free component registry validated by pydantic, with entry-point plugins.
 
-from .config import Component, ConfigModel, deep_merge, to_dict
+The config names (`ConfigModel`, `Component`, `deep_merge`, `to_dict`) are imported from registry.config,
+and with it pydantic, on first access: listing a registry's names and summaries imports no pydantic.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
 from .errors import (
     ConfigError,
     ContractError,
@@ -10,7 +17,12 @@ from .errors import (
     UnknownEntryError,
 )
 from .plugins import PluginInfo
-from .registry import Entry, LazyBuilder, Registry
+from .registry import Entry, LazyBuilder, Listed, Registry
+
+if TYPE_CHECKING:
+    from .config import Component, ConfigModel, deep_merge, to_dict
+
+_CONFIG_NAMES = ("Component", "ConfigModel", "deep_merge", "to_dict")
 
 __all__ = [
     "Component",
@@ -20,6 +32,7 @@ __all__ = [
     "DuplicateEntryError",
     "Entry",
     "LazyBuilder",
+    "Listed",
     "PluginInfo",
     "PluginLoadError",
     "Registry",
@@ -28,3 +41,14 @@ __all__ = [
     "deep_merge",
     "to_dict",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    """registry.config's names (pydantic), imported on first access (PEP 562)."""
+    if name in _CONFIG_NAMES:
+        from . import config
+
+        value = getattr(config, name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

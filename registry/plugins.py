@@ -1,11 +1,17 @@
-"""Entry-point discovery: lazy, cached, refreshable; a broken plugin never breaks listing."""
+"""Entry-point discovery: lazy, cached, refreshable; a broken plugin never breaks listing.
+
+importlib.metadata (some 20-30 ms of imports: email, zipfile, ...) is imported by the first scan, not
+with this module: a registry that is only looked up and built never pays for it.
+"""
 
 from __future__ import annotations
 
-import importlib.metadata as md
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    import importlib.metadata as md
 
 from .errors import PluginLoadError, RegistryError
 
@@ -33,6 +39,8 @@ class PluginIndex:
 
     def _scan(self) -> dict[str, md.EntryPoint]:
         if self._points is None:
+            import importlib.metadata as md
+
             self._points, self._infos = {}, {}
             for ep in md.entry_points(group=self.group):
                 dist = ep.dist
@@ -85,6 +93,8 @@ class PluginIndex:
 
 def distribution_of(module: str) -> tuple[str | None, str | None]:
     """(distribution, version) that ships the top-level package of `module`, if installed."""
+    import importlib.metadata as md
+
     top = module.split(".")[0]
     try:
         dists = md.packages_distributions().get(top, [])

@@ -11,9 +11,8 @@ import inspect
 import typing
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from .config import ConfigModel, deep_merge, to_dict, validate_entry_config
 from .errors import (
     ConfigError,
     ContractError,
@@ -24,6 +23,12 @@ from .errors import (
     suggest,
 )
 from .plugins import PluginIndex, PluginInfo
+
+if TYPE_CHECKING:
+    from .config import ConfigModel
+
+# registry.config (pydantic) is imported by the methods that need a config model, not by this module:
+# listing names, summaries and preset names (`Registry.list`, `Registry.listing`) imports no pydantic.
 
 
 @dataclass
@@ -39,6 +44,8 @@ class Entry:
     version: str | None = None
 
     def __post_init__(self) -> None:
+        from .config import ConfigModel
+
         if not (isinstance(self.config, type) and issubclass(self.config, ConfigModel)):
             raise RegistryError(f"entry {self.name!r}: config must be a ConfigModel subclass, got {self.config!r}")
         if not self.summary:
@@ -53,6 +60,8 @@ class Entry:
     @classmethod
     def from_builder(cls, name: str, builder: Callable[..., Any], **meta: Any) -> Entry:
         """An entry whose config model is the annotation of the builder's first parameter."""
+        from .config import ConfigModel
+
         params = list(inspect.signature(builder).parameters.values())
         hints = typing.get_type_hints(builder) if params else {}
         config = hints.get(params[0].name) if params else None
@@ -83,13 +92,7 @@ class LazyBuilder:
 
     def resolve(self) -> Callable[..., Any]:
         """The real builder (imports its module); a RegistryError naming it if it cannot be imported."""
-        try:
-            obj: Any = importlib.import_module(self.__module__)
-            for part in self.__qualname__.split("."):
-                obj = getattr(obj, part)
-        except (ImportError, AttributeError) as exc:
-            raise RegistryError(f"the builder {self.target!r} cannot be loaded: {type(exc).__name__}: {exc}") from exc
-        return typing.cast(Callable[..., Any], obj)
+        return typing.cast(Callable[..., Any], import_target(self.target, "the builder"))
 
     def __call__(self, cfg: Any) -> Any:
         return self.resolve()(cfg)
@@ -98,9 +101,65 @@ class LazyBuilder:
         return f"LazyBuilder({self.target!r})"
 
 
+def import_target(target: str, what: str) -> Any:
+    """The object "module:qualname" names (imports the module); a RegistryError naming `what` and the target."""
+    module, _, qualname = target.partition(":")
+    try:
+        if not module or not qualname:
+            raise ImportError(f"{target!r} is not 'module:qualname'")
+        obj: Any = importlib.import_module(module)
+        for part in qualname.split("."):
+            obj = getattr(obj, part)
+    except (ImportError, AttributeError) as exc:
+        raise RegistryError(f"{what} {target!r} cannot be loaded: {type(exc).__name__}: {exc}") from exc
+    return obj
+
+
 def _stands_for(lazy: Entry, real: Entry) -> bool:
     """Whether the lazy entry `lazy` is a placeholder of `real`: the same builder origin and config."""
     return isinstance(lazy.builder, LazyBuilder) and lazy.origin == real.origin and lazy.config is real.config
+
+
+def _qualified(obj: Any) -> str:
+    """"module:qualname" of a class or function."""
+    return f"{obj.__module__}:{obj.__qualname__}"
+
+
+@dataclass
+class _Pending:
+    """A lazy entry registered with its config named, not imported (`Registry.register_lazy(config="m:Class")`).
+
+    Listing reads these fields; the first `Registry.get` imports the config (and the presets, when named)
+    and turns the record into an `Entry` whose builder is still `builder` (the `LazyBuilder`).
+    """
+
+    name: str
+    builder: LazyBuilder
+    config: str
+    summary: str
+    presets: Mapping[str, Mapping[str, Any]] | str | None
+    preset_names: tuple[str, ...]
+
+    def config_matches(self, config: Any) -> bool:
+        """Whether `config` is the class this record names (by name; else by importing the named one)."""
+        if _qualified(config) == self.config:
+            return True
+        try:
+            return bool(import_target(self.config, "the config") is config)
+        except RegistryError:
+            return False
+
+
+@dataclass(frozen=True)
+class Listed:
+    """What `tp list` shows of an entry, read without importing its config, builder or presets."""
+
+    name: str
+    summary: str
+    presets: list[str]
+    origin: str
+    source: str | None = None
+    version: str | None = None
 
 
 class Registry:
@@ -117,6 +176,7 @@ class Registry:
         every built object; either raises (any exception, its message naming what is missing) to refuse."""
         self.kind = kind
         self._entries: dict[str, Entry] = {}
+        self._pending: dict[str, _Pending] = {}  # lazy entries whose config is not imported yet (never in _entries)
         self._plugins = PluginIndex(entry_point_group) if entry_point_group else None
         self._check_entry = check_entry
         self._check_built = check_built
@@ -150,7 +210,8 @@ class Registry:
                    check_built: Callable[[Any, str], None] | None = None) -> None:
         """Install the contract checks (see __init__) from the module that defines the contract.
 
-        The entry check also runs on the entries already added, so none escapes it.
+        The entry check also runs on the entries already added, so none escapes it (and on a lazy entry
+        registered with a named config when its config is imported, at its first `get`).
         """
         if check_entry is not None:
             self._check_entry = check_entry
@@ -183,14 +244,65 @@ class Registry:
         name: str,
         target: str,
         *,
-        config: type[ConfigModel],
+        config: type[ConfigModel] | str,
         summary: str = "",
-        presets: Mapping[str, Mapping[str, Any]] | None = None,
+        presets: Mapping[str, Mapping[str, Any]] | str | None = None,
+        preset_names: Sequence[str] | None = None,
     ) -> None:
         """Register the builder "module:qualname" without importing it (`LazyBuilder`): listing, showing
         and validating need only `config`; the first build imports the module, whose registration of
-        the real builder (same origin and config) replaces this entry."""
-        self.add(Entry(name, LazyBuilder(target), config, summary, {k: dict(v) for k, v in (presets or {}).items()}))
+        the real builder (same origin and config) replaces this entry.
+
+        `config` may be named, "module:qualname", and `presets` too (a mapping of that module, say):
+        then nothing is imported until the entry's first `get` (showing, validating, building), so
+        listing needs neither the config module nor pydantic. Named presets need `preset_names`, the
+        names `tp list` shows; the first `get` checks them against the imported mapping.
+        """
+        if not isinstance(config, str):
+            if isinstance(presets, str):
+                presets = typing.cast(Mapping[str, Mapping[str, Any]], import_target(presets, "the presets"))
+            self.add(Entry(name, LazyBuilder(target), config, summary,
+                           {k: dict(v) for k, v in (presets or {}).items()}))
+            return
+        if isinstance(presets, str) and preset_names is None:
+            raise RegistryError(f"{self.kind} {name!r}: presets named by {presets!r} need preset_names to be listed")
+        names = tuple(sorted(preset_names if preset_names is not None else (presets or {})))
+        if not isinstance(presets, str) and presets is not None and names != tuple(sorted(presets)):
+            raise RegistryError(f"{self.kind} {name!r}: preset_names {list(names)} are not the presets' names "
+                                f"{sorted(presets)}")
+        pending = _Pending(name, LazyBuilder(target), config, summary, presets, names)
+        old = self._entries.get(name)
+        if old is not None:  # registered already (the real builder, say): the same builder and config is a no-op
+            if old.origin == target and pending.config_matches(old.config):
+                return
+            raise DuplicateEntryError(f"{self.kind} {name!r} is already registered by {old.origin}; "
+                                      f"{target} cannot take the name")
+        other = self._pending.get(name)
+        if other is not None:
+            if other.builder.target == target and other.config == config:
+                return
+            raise DuplicateEntryError(f"{self.kind} {name!r} is already registered by {other.builder.target}; "
+                                      f"{target} cannot take the name")
+        self._pending[name] = pending
+
+    def _materialize(self, name: str) -> Entry:
+        """The entry of the lazy record `name`: imports its config (and named presets), checks the entry."""
+        pending = self._pending[name]
+        config = import_target(pending.config, f"the config of {self.kind} {name!r}")
+        presets = pending.presets
+        if isinstance(presets, str):
+            presets = typing.cast(Mapping[str, Mapping[str, Any]],
+                                  import_target(presets, f"the presets of {self.kind} {name!r}"))
+        if name not in self._pending:  # importing the config registered the real builder, which took its place
+            return self._entries[name]
+        if tuple(sorted(presets or {})) != pending.preset_names:
+            raise RegistryError(f"{self.kind} {name!r}: the presets are {sorted(presets or {})}, but it was "
+                                f"registered (and is listed) with {list(pending.preset_names)}")
+        entry = Entry(name, pending.builder, config, pending.summary, {k: dict(v) for k, v in (presets or {}).items()})
+        self._run_entry_check(entry)
+        del self._pending[name]
+        self._entries[name] = entry
+        return entry
 
     def add(self, entry: Entry, override: bool = False) -> None:
         """Add an entry. The same builder and config again is a no-op; another object needs override.
@@ -198,6 +310,15 @@ class Registry:
         A real builder replaces the lazy entry that stands for it (`register_lazy`), and a lazy entry
         for a builder already registered is a no-op.
         """
+        pending = self._pending.get(entry.name)
+        if pending is not None and not override:
+            if entry.origin != pending.builder.target or not pending.config_matches(entry.config):
+                raise DuplicateEntryError(
+                    f"{self.kind} {entry.name!r} is already registered by {pending.builder.target}; "
+                    f"{entry.origin} cannot take the name (pass override=True to replace it)"
+                )
+            if isinstance(entry.builder, LazyBuilder):  # another lazy entry for it: the first one stays
+                return
         old = self._entries.get(entry.name)
         if old is not None and not override:
             if old.builder is entry.builder and old.config is entry.config:
@@ -210,6 +331,7 @@ class Registry:
                     f"{entry.origin} cannot take the name (pass override=True to replace it)"
                 )
         self._run_entry_check(entry)
+        self._pending.pop(entry.name, None)
         self._entries[entry.name] = entry
 
     def _run_entry_check(self, entry: Entry) -> None:
@@ -226,7 +348,7 @@ class Registry:
     def list(self, pattern: str | None = None) -> list[str]:
         """Sorted names (built-ins and plugins, plugins not imported), filtered by an fnmatch pattern."""
         self.load_builtins()
-        names = set(self._entries)
+        names = set(self._entries) | set(self._pending)
         if self._plugins is not None:
             names |= set(self._plugins.names())
         ordered = sorted(names)
@@ -235,7 +357,7 @@ class Registry:
     def is_builtin(self, name: str) -> bool:
         """Whether `name` is registered in-process (a built-in), not offered by an entry-point plugin."""
         self.load_builtins()
-        return name in self._entries
+        return name in self._entries or name in self._pending
 
     def __contains__(self, name: object) -> bool:
         return isinstance(name, str) and name in self.list()
@@ -249,6 +371,8 @@ class Registry:
         self.load_builtins()
         if name in self._entries:
             return self._entries[name]
+        if name in self._pending:
+            return self._materialize(name)
         if self._plugins is not None and self._plugins.info(name) is not None:
             return self._plugins.load(name, self._entry_from_plugin)
         raise UnknownEntryError(self.kind, name, self.list(), path)
@@ -274,10 +398,28 @@ class Registry:
         self.load_builtins()  # a clash with a built-in is only seen once the built-ins are in
         infos = self._plugins.infos()
         for info in infos:
-            if info.name in self._entries and info.error is None:
+            if self.is_builtin(info.name) and info.error is None:
                 info.error = (f"refused: the name clashes with the built-in {self.kind} {info.name!r} "
-                              f"({self._entries[info.name].origin}), which is used instead; rename the entry point")
+                              f"({self._origin(info.name)}), which is used instead; rename the entry point")
         return infos
+
+    def _origin(self, name: str) -> str:
+        """module:qualname of a built-in's builder (a lazy one's target: nothing is imported)."""
+        pending = self._pending.get(name)
+        return pending.builder.target if pending is not None else self._entries[name].origin
+
+    def listing(self, name: str) -> Listed:
+        """Summary, preset names, origin, source and version of entry `name`, as `tp list` shows them.
+
+        A lazy entry registered with a named config is read from its registration (nothing imported);
+        any other entry is looked up with `get` (a plugin is loaded).
+        """
+        self.load_builtins()
+        pending = self._pending.get(name)
+        if pending is not None:
+            return Listed(name, pending.summary, list(pending.preset_names), pending.builder.target)
+        entry = self.get(name)
+        return Listed(name, entry.summary, sorted(entry.presets), entry.origin, entry.source, entry.version)
 
     def refresh(self) -> None:
         """Forget the cached entry points (tests install plugins at run time)."""
@@ -306,6 +448,8 @@ class Registry:
     # -- configs and building -----------------------------------------------------------------
     def validate(self, cfg: Mapping[str, Any] | ConfigModel, path: str | None = None) -> ConfigModel:
         """Validate a config dict naming its entry with `type`; the caller's dict is never mutated."""
+        from .config import ConfigModel, validate_entry_config
+
         path = self.kind if path is None else path
         if isinstance(cfg, ConfigModel):
             if cfg.type_name is None or cfg.type_name not in self.list():
@@ -331,6 +475,8 @@ class Registry:
 
         A ValueError the builder raises becomes a ConfigError naming the entry.
         """
+        from .config import to_dict
+
         validated = self.validate(cfg)
         type_name = validated.type_name
         assert type_name is not None  # for mypy: validate() returns configs tagged with their entry
@@ -351,10 +497,14 @@ class Registry:
 
     def default_config(self, name: str) -> dict[str, Any]:
         """The full default config of an entry as a plain dict."""
+        from .config import to_dict
+
         return to_dict(self.validate({"type": name}))
 
     def preset_config(self, name: str, preset: str) -> dict[str, Any]:
         """The full config of a named preset: its overrides on top of the defaults, validated."""
+        from .config import deep_merge, to_dict
+
         entry = self.get(name)
         if preset not in entry.presets:
             raise UnknownEntryError(name, preset, entry.presets, what="preset")
@@ -362,7 +512,7 @@ class Registry:
         return to_dict(self.validate(merged))
 
     def __repr__(self) -> str:
-        return f"Registry({self.kind!r}, {len(self._entries)} built-in entries)"
+        return f"Registry({self.kind!r}, {len(self._entries) + len(self._pending)} built-in entries)"
 
 
 def _article(word: str) -> str:

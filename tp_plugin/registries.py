@@ -4,8 +4,9 @@ no module that fills them.
 Each registry names the package whose import registers its built-ins (`tp_plugin.models` for the
 model components, `tp_plugin.data` for the datasets) and imports it itself on its first lookup or
 listing, so `MODELS.build(...)` works without a set-up call; `load_builtins()` fills every registry
-at once. Neither imports torch: the built-in models and components are lazy entries
-(tp_plugin.models.catalog) whose first build imports their torch module. The MODELS contract checks
+at once. Neither imports torch: the built-in models, components and datasets are lazy entries
+(tp_plugin.models.catalog, tp_plugin.data) whose first build imports their module (torch, for a model); they name
+their configs, so listing them imports no config module (pydantic, numpy) either. The MODELS contract checks
 are installed by tp_plugin.models.catalog (tp_plugin.models.protocol, imported when a check runs).
 Third-party models come through the entry-point group `tp_plugin.models` and are imported only when built.
 """

@@ -38,6 +38,20 @@ def register(sub: Any) -> None:
     p.add_argument("--allow-gpu-fallback", action="store_true",
                    help="let documented GPU fallbacks through (the linter's partition limits still apply)")
     p.add_argument("--opset", type=int, default=None, help="ONNX opset (default 18, the lowest the encoder needs)")
+    p.add_argument("--parity-steps", type=int, default=None, metavar="N",
+                   help="scans of the synthetic stream the FP32, FP16 (and INT8) checks run (default 10; 0 skips "
+                        "the checks and the manifest records none)")
+    p.add_argument("--threads", type=int, default=None, help="onnxruntime threads for the checks and calibration")
+    q = p.add_argument_group("INT8 (a calibrated Q/DQ dense.onnx)")
+    q.add_argument("--int8", action="store_true", help="quantize dense.onnx to INT8 (Q/DQ), calibrated on --calib")
+    q.add_argument("--calib", default=None, metavar="DATA",
+                   help="'synthetic' (the synthetic world's train split) or a recorded drive folder (tp run --scans)")
+    q.add_argument("--calib-frames", type=int, default=None, metavar="N", help="calibration frames (default 64)")
+    q.add_argument("--calib-method", choices=["entropy", "percentile", "minmax"], default=None,
+                   help="how tensor ranges come from the calibration data (default minmax)")
+    q.add_argument("--calib-seed", type=int, default=None, help="seed of the synthetic calibration scenes (default 0)")
+    q.add_argument("--int8-state", choices=["int8", "fp16"], default=None,
+                   help="TimePillars' hidden state at the graph boundary: quantized, or kept FP16 (default fp16)")
     p.set_defaults(func=run)
 
 
@@ -84,6 +98,12 @@ def run(args: argparse.Namespace) -> int:
 
     if opset > onnx.defs.onnx_opset_version():  # torch.onnx would silently emit its default opset instead
         raise CLIError(f"--opset {opset}: the installed onnx knows opsets up to {onnx.defs.onnx_opset_version()}")
+    calib = calibration_spec(args)
+    steps = 10 if args.parity_steps is None else args.parity_steps
+    if steps < 0:
+        raise CLIError(f"--parity-steps {steps}: must be >= 0")
+    if args.threads is not None and args.threads < 1:
+        raise CLIError(f"--threads {args.threads}: must be >= 1")
     out = Path(args.out)
     try:
         check_destination(out.absolute())
@@ -111,11 +131,36 @@ def run(args: argparse.Namespace) -> int:
             model = build_untrained(config)
     init_seed = None if checkpoint or args.weights else UNTRAINED_SEED
     what = f"{args.model}{f' ({args.preset})' if args.preset else ''}"
+    doing = "exporting the two graphs, linting dense.onnx" + (", calibrating INT8" if calib else "")
     result = ship(model, out, target=target, allow_gpu_fallback=args.allow_gpu_fallback, preset=args.preset,
                   opset=opset, checkpoint=checkpoint, weights=args.weights, init_seed=init_seed,
-                  progress=f"tp export: {what}: exporting the two graphs, linting dense.onnx for {target}")
+                  progress=f"tp export: {what}: {doing} for {target}", parity_steps=steps, int8=calib,
+                  threads=args.threads)
     print(format_result(result, args.model, args.preset))
     return 0
+
+
+def calibration_spec(args: argparse.Namespace) -> Any:
+    """The CalibrationSpec of --int8 and its --calib* flags (None without --int8); CLIError on a bad combination."""
+    given = [f for f, v in (("--calib", args.calib), ("--calib-frames", args.calib_frames),
+                            ("--calib-method", args.calib_method), ("--calib-seed", args.calib_seed),
+                            ("--int8-state", args.int8_state)) if v is not None]
+    if not args.int8:
+        if given:
+            raise CLIError(f"{given[0]} needs --int8")
+        return None
+    if args.calib is None:
+        raise CLIError("--int8 needs --calib DATA: 'synthetic' or a recorded drive folder")
+    if args.calib != "synthetic" and not Path(args.calib).is_dir():
+        raise CLIError(f"--calib {args.calib}: not 'synthetic' and not a folder")
+    from tp_plugin.export.quantize import CalibrationError, CalibrationSpec
+
+    values = {"source": args.calib, "frames": args.calib_frames, "method": args.calib_method,
+              "seed": args.calib_seed, "state": args.int8_state}
+    try:
+        return CalibrationSpec(**{k: v for k, v in values.items() if v is not None})
+    except CalibrationError as exc:
+        raise CLIError(str(exc)) from None
 
 
 def build_untrained(config: dict[str, Any], seed: int = UNTRAINED_SEED) -> Any:
@@ -131,13 +176,16 @@ def build_untrained(config: dict[str, Any], seed: int = UNTRAINED_SEED) -> Any:
 
 def ship(model: Any, out: str | Path, *, target: str | None = None, allow_gpu_fallback: bool = False,
          preset: str | None = None, opset: int | None = None, checkpoint: str | Path | None = None,
-         weights: str | None = None, init_seed: int | None = None, progress: str | None = None) -> Any:
+         weights: str | None = None, init_seed: int | None = None, progress: str | None = None,
+         parity_steps: int | None = None, int8: Any = None, threads: int | None = None) -> Any:
     """export() through the ship gate, its refusals as CLIError: exit 1 on a lint fail or export failure.
 
     `progress`: the text of an elapsed-time line on stderr while it runs (a terminal only; see .progress).
     """
     from constraints.errors import LintError, TargetError
     from tp_plugin.export import DEFAULT_TARGET, OPSET, DestinationError, ExportFailure, export
+    from tp_plugin.export.gate import PARITY_STEPS
+    from tp_plugin.export.quantize import CalibrationError
 
     from .progress import elapsed
 
@@ -146,7 +194,8 @@ def ship(model: Any, out: str | Path, *, target: str | None = None, allow_gpu_fa
         with elapsed(progress or "", quiet=progress is None):  # closed (line cleared) before a report prints
             return export(model, out, target=target, allow_gpu_fallback=allow_gpu_fallback, preset=preset,
                           opset=OPSET if opset is None else opset, checkpoint=checkpoint, weights=weights,
-                          init_seed=init_seed)
+                          init_seed=init_seed, parity_steps=PARITY_STEPS if parity_steps is None else parity_steps,
+                          int8=int8, threads=threads)
     except LintError as exc:
         from constraints.formats import report_to_text
 
@@ -157,6 +206,8 @@ def ship(model: Any, out: str | Path, *, target: str | None = None, allow_gpu_fa
         raise CLIError(str(exc)) from None
     except ExportFailure as exc:
         raise CLIError(str(exc), code=1) from None
+    except CalibrationError as exc:
+        raise CLIError(str(exc)) from None
 
 
 def _check_target(target: str) -> None:
@@ -189,6 +240,15 @@ def format_result(result: Any, name: str, preset: str | None) -> str:
     lines.append(f"lint dense.onnx for {m.target}: {result.report.verdict} ({counts['error']} errors, "
                  f"{counts['warning']} warnings, {counts['info']} info)"
                  + (" with GPU fallback allowed" if m.allow_gpu_fallback else ""))
+    if m.calibration is not None:
+        c = m.calibration
+        state = f", hidden state {c.state} at the graph boundary" if c.state else ""
+        lines.append(f"INT8: dense.onnx is a Q/DQ graph ({c.qdq_pairs} Q/DQ pairs, {c.aligned_groups} range groups "
+                     f"aligned), calibrated {c.method} on {c.frames} frames of {c.source}{state}; ranges in "
+                     f"{c.ranges_file}")
+    from tp_plugin.export.precision import describe
+
+    lines += [f"parity {describe(r)}" for r in m.parity or []]
     lines.append(f"manifest: {result.directory / 'manifest.json'}")
     if m.untrained:
         lines.append("note: the weights are untrained (the manifest says \"untrained\": true): the graphs are for "

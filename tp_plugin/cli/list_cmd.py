@@ -48,9 +48,9 @@ def _rows(reg: Any, pattern: str | None) -> list[dict[str, Any]]:
                          "summary": "", "presets": [], "plugin": True, "error": plugin.error})
             if not reg.is_builtin(name):
                 continue
-        entry = reg.get(name)
+        entry = reg.listing(name)  # a lazy built-in's registration: no config module, no pydantic imported
         rows.append({"kind": reg.kind, "name": name, "source": "tp-plugin" if entry.source is None else entry.source,
-                     "version": entry.version, "summary": entry.summary, "presets": sorted(entry.presets),
+                     "version": entry.version, "summary": entry.summary, "presets": entry.presets,
                      "plugin": False, "error": None})
     return rows
 

@@ -1,4 +1,9 @@
-"""`tp`: the command line. Each subcommand is a module of this package with register() and run()."""
+"""`tp`: the command line. Each subcommand is a module of this package with register() and run().
+
+`tp COMMAND ...` imports and registers only COMMAND's module (`make_parser(COMMAND)`): `tp list` does
+not pay for the argument parsers, and imports, of the other commands. `tp --help`, `tp` alone and an
+unknown command build every subcommand's parser, so the help lists them all.
+"""
 
 from __future__ import annotations
 
@@ -10,19 +15,20 @@ from tp_plugin import __version__
 
 from .errors import CLIError, drop_stdout
 
-COMMANDS = (
-    "list_cmd",
-    "weights_cmd",
-    "show",
-    "build",
-    "train_cmd",
-    "eval_cmd",
-    "viz",
-    "export_cmd",
-    "run_cmd",
-    "data_cmd",
-    "demo",
-)
+COMMANDS = {
+    "list": "list_cmd",
+    "weights": "weights_cmd",
+    "show": "show",
+    "build": "build",
+    "train": "train_cmd",
+    "eval": "eval_cmd",
+    "viz": "viz",
+    "export": "export_cmd",
+    "run": "run_cmd",
+    "data": "data_cmd",
+    "demo": "demo",
+}
+"""Subcommand -> the module of this package that registers it (in `tp --help` order)."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -36,14 +42,16 @@ LINT = "lint"
 """`tp lint ARGS` is `tp-lint ARGS` (constraints.cli.main): the same arguments, output and exit codes."""
 
 
-def make_parser() -> argparse.ArgumentParser:
+def make_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The `tp` parser with every subcommand, or only `command`'s (one of COMMANDS: its module alone is imported)."""
     parser = _Parser(prog="tp", description="TimePillars model zoo: build, export, lint, run, evaluate.")
     parser.add_argument("--version", action="version", version=f"tp-plugin {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-    for name in COMMANDS:
-        importlib.import_module(f"tp_plugin.cli.{name}").register(sub)
-    # listed for --help only: main() hands `tp lint ...` to tp-lint before this parser sees it
-    sub.add_parser(LINT, help="lint an ONNX graph for the DLA/TensorRT (the same as tp-lint)", add_help=False)
+    for name in [command] if command in COMMANDS else COMMANDS:
+        importlib.import_module(f"tp_plugin.cli.{COMMANDS[name]}").register(sub)
+    if command not in COMMANDS:
+        # listed for --help only: main() hands `tp lint ...` to tp-lint before this parser sees it
+        sub.add_parser(LINT, help="lint an ONNX graph for the DLA/TensorRT (the same as tp-lint)", add_help=False)
     return parser
 
 
@@ -53,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
         from constraints.cli import main as lint_main
 
         return lint_main(arguments[1:])
-    parser = make_parser()
+    parser = make_parser(arguments[0] if arguments and arguments[0] in COMMANDS else None)
     try:
         args = parser.parse_args(arguments)
     except SystemExit as exc:  # --help and --version (0), usage errors (2): a return code, as for commands

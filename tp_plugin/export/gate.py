@@ -10,6 +10,7 @@ renames the folder onto ``out``. On a fail it removes the staging folder and rai
 from __future__ import annotations
 
 import os
+import tempfile
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -17,12 +18,15 @@ from typing import TYPE_CHECKING, Any
 
 from tp_plugin import __version__
 
-from .graphs import DENSE_FILE, ENCODER_FILE, OPSET, GraphSpec, export_graphs, is_recurrent
+from .graphs import DENSE_FILE, ENCODER_FILE, OPSET, ExportFailure, GraphSpec, export_graphs, is_recurrent
 from .manifest import (
+    RANGES_FILE,
+    CalibrationRecord,
     CheckpointRef,
     ExportManifest,
     GraphIO,
     LintRecord,
+    ParityRecord,
     RuntimeSpec,
     Versions,
     file_entries,
@@ -34,9 +38,17 @@ if TYPE_CHECKING:
     from constraints import Report
     from tp_plugin.models.protocol import DetectorModule
 
+    from .quantize import CalibrationSpec
+
 DEFAULT_TARGET = "orin-dla-trt10"
+PARITY_STEPS = 10
+"""Scans of the synthetic stream each precision check runs (the state carried through them)."""
 ENCODER_TARGET = "gpu-trt10"
 """The encoder (scatter, gathers) is meant for the GPU; it is linted for this target, for the record only."""
+
+
+class PrecisionError(ExportFailure):
+    """A precision check failed: the graphs do not compute what the model computes within its tolerance."""
 
 
 @dataclass(frozen=True)
@@ -118,6 +130,9 @@ def export(
     checkpoint: str | os.PathLike[str] | None = None,
     weights: str | None = None,
     init_seed: int | None = None,
+    parity_steps: int = PARITY_STEPS,
+    int8: CalibrationSpec | None = None,
+    threads: int | None = None,
 ) -> ExportResult:
     """Export `model` to `out` if its dense graph passes `target`; raise constraints.LintError if not.
 
@@ -128,6 +143,13 @@ def export(
     ``"untrained": true`` and the seed. Raises DestinationError (staging) before any work if `out`
     cannot be written, ExportFailure if torch.onnx cannot export a graph, and KeyboardInterrupt on
     Ctrl-C; a raise leaves nothing behind.
+
+    Precision checks (`parity_steps` > 0, over a synthetic stream of that many scans plus random inputs):
+    FP32 onnxruntime against torch (tolerance 1e-4), the FP16 copy of dense.onnx against FP32 (refused
+    for DLA targets beyond its tolerance: the DLA has no FP32), and with `int8` the Q/DQ graph against
+    FP32. A failing check raises PrecisionError; every result is recorded in the manifest's ``parity``.
+    `int8` replaces dense.onnx by the calibrated Q/DQ graph (see quantize.py), lints it with the INT8
+    rules and ships its range file.
     """
     if init_seed is not None and (checkpoint is not None or weights is not None):
         raise ValueError("init_seed marks untrained weights; it cannot come with a checkpoint or weights")
@@ -142,7 +164,7 @@ def export(
         report.raise_for_verdict()  # LintError: the staging folder is removed on the way out
         encoder_report = _renamed(lint(str(staging / ENCODER_FILE), target=ENCODER_TARGET,
                                        allow_gpu_fallback=True), ENCODER_FILE)
-        manifest = ExportManifest(
+        fields: dict[str, Any] = dict(
             model=name,
             preset=preset,
             config=config,
@@ -156,16 +178,96 @@ def export(
             allow_gpu_fallback=allow_gpu_fallback,
             lint=LintRecord.model_validate(lint_summary(report)),
             encoder_lint=LintRecord.model_validate(lint_summary(encoder_report)),
-            files=file_entries(staging),
             graphs={file: GraphIO.model_validate(spec.to_dict()) for file, spec in graphs.items()},
             runtime=runtime_spec(model),
             package_version=__version__,
             versions=versions(),
             created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
         )
+        manifest = ExportManifest(files=file_entries(staging), **fields)
+        manifest.write(staging)  # the FP32 folder: the runtime the checks and the calibration stream through
+        checks = (_precision_checks(model, staging, target, parity_steps, threads, enforce_fp16=init_seed is None)
+                  if parity_steps > 0 else [])
+        if int8 is not None:
+            calibration, report, int8_check = _quantize(model, staging, int8, target, allow_gpu_fallback,
+                                                        parity_steps, threads)
+            checks.append(int8_check)
+            fields.update(precision="int8", calibration=calibration, lint=LintRecord.model_validate(
+                lint_summary(report)))
+        manifest = ExportManifest(files=file_entries(staging, manifest_files(int8 is not None)),
+                                  parity=[ParityRecord.model_validate(c) for c in checks] if checks else None,
+                                  **fields)
+        failed = [c for c in manifest.parity or [] if not c.passed and c.enforced]
+        if failed:
+            from .precision import describe
+
+            raise PrecisionError(f"refused: {describe(failed[0])}")
         manifest.write(staging)
         directory = staged.publish()
     return ExportResult(directory, manifest, report, encoder_report, graphs)
+
+
+def manifest_files(int8: bool) -> tuple[str, ...]:
+    """The files an export ships besides manifest.json."""
+    return (ENCODER_FILE, DENSE_FILE) + ((RANGES_FILE,) if int8 else ())
+
+
+def _precision_checks(model: DetectorModule, folder: Path, target: str, steps: int, threads: int | None,
+                      enforce_fp16: bool = True) -> list[dict[str, Any]]:
+    """FP32 parity against torch, then the FP16 copy of dense.onnx against FP32.
+
+    An FP16 fail refuses DLA targets for trained weights; untrained exports (random initialisation, for
+    shapes, lint and latency) and GPU targets record it without refusing.
+    """
+    from constraints.targets import load_target
+
+    from .parity import check_parity, synthetic_scans
+    from .precision import (
+        FP16_SCORE_TOLERANCE,
+        FP16_TOLERANCE,
+        compare_random,
+        compare_streams,
+        fp16_copy,
+        fp32_record,
+        variant_record,
+    )
+
+    scans = synthetic_scans(model, steps, seed=1)
+    fp32 = fp32_record(check_parity(model, folder, scans, threads=threads))
+    with tempfile.TemporaryDirectory(prefix="tp-fp16-") as tmp:
+        half = fp16_copy(folder / DENSE_FILE, Path(tmp) / DENSE_FILE)
+        result = compare_random(folder / DENSE_FILE, half, model, "fp16", threads=threads)
+        result = compare_streams(folder, half, "fp16", [scans], threads=threads, result=result)
+    fp16 = variant_record(result, len(scans), FP16_TOLERANCE, FP16_SCORE_TOLERANCE, None)
+    if not (enforce_fp16 and load_target(target).is_dla):
+        fp16["enforced"] = False  # recorded, not enforced: a GPU target can build FP32
+    return [fp32, fp16]
+
+
+def _quantize(model: DetectorModule, folder: Path, spec: CalibrationSpec, target: str, allow_gpu_fallback: bool,
+              steps: int, threads: int | None) -> tuple[CalibrationRecord, Report, dict[str, Any]]:
+    """Calibrate and write the Q/DQ dense.onnx over the FP32 one, lint it, check it against FP32."""
+    from constraints import lint
+
+    from .parity import synthetic_scans
+    from .precision import INT8_SCORE_TOLERANCE, INT8_STATE_DRIFT_TOLERANCE, compare_streams, variant_record
+    from .quantize import quantize_dense
+
+    with tempfile.TemporaryDirectory(prefix=".int8-", dir=folder) as tmp:  # same file system: os.replace
+        work = Path(tmp)
+        result = quantize_dense(folder, work, spec, threads=threads)
+        scans = synthetic_scans(model, max(steps, 1), seed=1)
+        compared = compare_streams(folder, result.graph, "int8", [scans], threads=threads)
+        os.replace(result.graph, folder / DENSE_FILE)
+        os.replace(result.ranges_file, folder / RANGES_FILE)
+    report = _renamed(lint(str(folder / DENSE_FILE), target=target, allow_gpu_fallback=allow_gpu_fallback),
+                      DENSE_FILE)
+    report.raise_for_verdict()
+    record = CalibrationRecord.model_validate({**spec.record(), "frames": result.frames, "state": result.state,
+                                               "qdq_pairs": result.qdq_pairs, "aligned_groups": result.aligned_groups})
+    check = variant_record(compared, len(scans), None, INT8_SCORE_TOLERANCE,
+                           INT8_STATE_DRIFT_TOLERANCE if compared.state_drift else None)
+    return record, report, check
 
 
 def _renamed(report: Report, name: str) -> Report:

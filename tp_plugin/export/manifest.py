@@ -41,6 +41,8 @@ FORMAT: Final = "tp-plugin-export"
 FORMAT_VERSION: Final = 2
 """2: the manifest carries its own checksum and is validated as `ExportManifest` (1: neither)."""
 GRAPH_FILES = ("encoder.onnx", "dense.onnx")
+RANGES_FILE = "dense.ranges.json"
+"""INT8 exports only: the per-tensor dynamic ranges of dense.onnx (tensor name -> absolute range)."""
 CHECKSUM_KEY = "checksum"
 
 
@@ -137,6 +139,49 @@ class LintRecord(_Strict):
     findings: list[FindingRecord]
 
 
+class ParityRecord(_Strict):
+    """One precision check of the export: what ran against what, the worst errors, the tolerances, the verdict.
+
+    `precision` "fp32": onnxruntime against torch eager; "fp16": the FP16 copy of dense.onnx against
+    the FP32 graph; "int8": the Q/DQ dense.onnx against the FP32 graph. `worst_relative` is max |diff| /
+    max |reference| over every output and case, `worst_score` the largest class-score change, and
+    `worst_state_drift` the largest relative L2 difference of a carried hidden state (recurrent models).
+    `passed` is the verdict against the tolerances; `enforced` whether a fail refuses the export.
+    """
+
+    precision: Literal["fp32", "fp16", "int8"]
+    against: Literal["torch", "fp32-onnx"]
+    steps: NonNegativeInt
+    outputs_compared: NonNegativeInt
+    worst_relative: float
+    worst_at: str
+    tolerance: float | None
+    worst_score: float | None = None
+    score_tolerance: float | None = None
+    worst_state_drift: float | None = None
+    state_drift_tolerance: float | None = None
+    passed: bool
+    enforced: bool = True
+    """False where a fail is recorded but does not refuse (FP16 on a GPU target, or untrained weights)."""
+
+
+class CalibrationRecord(_Strict):
+    """How an INT8 dense.onnx was calibrated, and what the Q/DQ graph holds."""
+
+    source: str
+    frames: PositiveInt
+    method: Literal["entropy", "percentile", "minmax"]
+    seed: int
+    state: Literal["int8", "fp16"] | None
+    sequence_length: PositiveInt | None = None
+    split: str | None = None
+    data_preset: str | None = None
+    percentile: float | None = None
+    qdq_pairs: NonNegativeInt
+    aligned_groups: NonNegativeInt
+    ranges_file: Literal["dense.ranges.json"] = "dense.ranges.json"
+
+
 class Versions(_Strict):
     """The versions that made the export."""
 
@@ -208,17 +253,35 @@ class ExportManifest(_Strict):
     package_version: str
     versions: Versions
     created: str
+    precision: Literal["fp32", "int8"] = "fp32"
+    calibration: CalibrationRecord | None = None
+    parity: list[ParityRecord] | None = None
 
     @model_validator(mode="after")
     def _consistent(self) -> ExportManifest:
-        for key, entries in (("files", self.files), ("graphs", self.graphs)):
-            if sorted(entries) != sorted(GRAPH_FILES):
-                raise ValueError(f"{key} must list exactly {', '.join(GRAPH_FILES)}, got {sorted(entries)}")
+        files = self.shipped_files
+        for key, entries, expected in (("files", self.files, files), ("graphs", self.graphs, GRAPH_FILES)):
+            if sorted(entries) != sorted(expected):
+                raise ValueError(f"{key} must list exactly {', '.join(expected)}, got {sorted(entries)}")
+        if (self.precision == "int8") != (self.calibration is not None):
+            raise ValueError(f"precision {self.precision!r} needs a calibration record exactly when int8")
         if self.untrained != (self.init_seed is not None):
             raise ValueError(f"untrained {self.untrained} needs init_seed exactly when true, got {self.init_seed}")
         if self.untrained and (self.checkpoint is not None or self.weights is not None):
             raise ValueError("untrained weights cannot come with a checkpoint or weights")
         return self
+
+    @property
+    def shipped_files(self) -> tuple[str, ...]:
+        """The files the folder ships besides manifest.json: the graphs, and the range file of an INT8 export."""
+        return GRAPH_FILES + ((RANGES_FILE,) if self.precision == "int8" else ())
+
+    @model_serializer(mode="wrap")
+    def _drop_absent(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        data: dict[str, Any] = handler(self)
+        # absent keys are not written (an FP32 export without checks reads as before these keys existed)
+        return {k: v for k, v in data.items()
+                if not ((v is None and k in ("calibration", "parity")) or (k, v) == ("precision", "fp32"))}
 
     @property
     def checksum(self) -> str:
@@ -292,7 +355,7 @@ def load_manifest(folder: str | os.PathLike[str], verify: bool = True) -> Export
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ManifestError(f"{path}: not valid JSON ({exc})") from None
     manifest = ExportManifest.from_json(data, path)
-    for name in GRAPH_FILES:
+    for name in manifest.shipped_files:
         file = folder / name
         if not file.is_file():
             raise ManifestError(f"{folder}: {name} is missing")

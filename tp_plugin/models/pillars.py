@@ -218,6 +218,11 @@ class DynamicPillarizer(nn.Module):
         """L * W, the size of the flat canvas."""
         return self.grid.nx * self.grid.ny
 
+    @property
+    def z_mid(self) -> float:
+        """The z of every pillar centre: the middle of the z range."""
+        return 0.5 * (self.grid.z_range[0] + self.grid.z_range[1])
+
     def forward(self, points: torch.Tensor, mask: torch.Tensor) -> PillarPoints:
         mask = check_point_batch(points, mask, self.point_dims)
         g = self.grid
@@ -233,10 +238,9 @@ class DynamicPillarizer(nn.Module):
         index = torch.where(valid, cell, torch.zeros_like(cell))
 
         # offsets to the pillar centre; small numbers, so their per-pillar sums stay accurate in float32
-        z_mid = 0.5 * (g.z_range[0] + g.z_range[1])
         dx = pts[..., 0] - (g.x_range[0] + (ix + 0.5) * g.cell_size)
         dy = pts[..., 1] - (g.y_range[0] + (iy + 0.5) * g.cell_size)
-        dz = pts[..., 2] - z_mid
+        dz = pts[..., 2] - self.z_mid
         vf = valid.to(points.dtype)
         local = torch.stack([dx, dy, dz], dim=1) * vf.unsqueeze(1)  # (B, 3, N)
 

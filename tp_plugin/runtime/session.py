@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -11,6 +11,18 @@ if TYPE_CHECKING:
     from tp_plugin.export.manifest import GraphIO
 
 DTYPES = {"float32": np.float32, "bool": np.bool_}
+
+
+def session_options(threads: int | None = None) -> Any:
+    """The runtime's onnxruntime SessionOptions (the same for every graph and model)."""
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.log_severity_level = 3
+    if threads is not None:
+        options.intra_op_num_threads = threads
+        options.inter_op_num_threads = 1
+    return options
 
 
 class GraphSession:
@@ -25,11 +37,7 @@ class GraphSession:
         import onnxruntime as ort
 
         self.path = Path(path)
-        options = ort.SessionOptions()
-        options.log_severity_level = 3
-        if threads is not None:
-            options.intra_op_num_threads = threads
-            options.inter_op_num_threads = 1
+        options = session_options(threads)
         try:
             self.session = ort.InferenceSession(str(self.path), options,
                                                 providers=providers or ["CPUExecutionProvider"])

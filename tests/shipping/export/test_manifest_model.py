@@ -27,7 +27,9 @@ Tamper = Callable[[dict[str, Any]], None]
 
 DOCUMENTED_KEYS = {"format", "format_version", "model", "preset", "config", "checkpoint", "weights", "untrained",
                    "init_seed", "opset", "target", "allow_gpu_fallback", "lint", "encoder_lint", "files", "graphs",
-                   "runtime", "package_version", "versions", "created", "checksum"}
+                   "runtime", "package_version", "versions", "created", "parity", "checksum"}
+INT8_KEYS = {"precision", "calibration"}
+"""Written by INT8 exports only (tests/shipping/export/test_int8_export.py)."""
 
 
 def copy_export(exported: Callable[[str], Any], tmp_path: Path, name: str = "timepillars") -> Path:
@@ -102,7 +104,7 @@ def test_every_written_key_is_documented():
     doc = (Path(__file__).parents[3] / "docs" / "export.md").read_text()
     table = doc.split("### manifest.json", 1)[1].split("| key | content |", 1)[1].split("\n\n", 1)[0]
     documented = {key for row in table.splitlines()[2:] for key in re.findall(r"`([a-z_]+)`", row.split("|")[1])}
-    assert documented == DOCUMENTED_KEYS == set(ExportManifest.model_fields) | {"checksum"}
+    assert documented == DOCUMENTED_KEYS | INT8_KEYS == set(ExportManifest.model_fields) | {"checksum"}
 
 
 def test_streaming_detector_takes_its_grids_from_the_model(exported):

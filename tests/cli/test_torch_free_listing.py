@@ -37,8 +37,9 @@ sys.exit(code)
 HEAVY = ("torch", "numpy", "pydantic", "pydantic_core", "onnx", "onnxruntime", "PIL", "matplotlib", "scipy")
 """Modules `tp list` and `tp --help` must not import: each costs tens of milliseconds of start-up, or more."""
 LIGHT = [["list"], ["list", "--all"], ["list", "--all", "--json"], ["list", "time*"], ["--help"], ["list", "--help"]]
-SHOWING = {"torch", "onnx", "onnxruntime", "PIL", "matplotlib", "scipy"}
-"""Modules `tp show` must not import (it validates configs, so it needs pydantic, and numpy for the BEV grid)."""
+SHOWING = {"torch", "numpy", "onnx", "onnxruntime", "PIL", "matplotlib", "scipy"}
+"""Modules `tp show` must not import (it validates configs, so it needs pydantic; the BEV grid and the class
+names come from the numpy-free tp_plugin.data.grid)."""
 
 EAGER = ("import tp_plugin.models.detectors.timepillars, tp_plugin.models.detectors.pointpillars, "
          "tp_plugin.models.detectors.mf_pointpillars")

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pydantic import model_validator
 
 from registry import ConfigModel
-from tp_plugin.data.types import BevGrid
+from tp_plugin.data.grid import BevGrid
 
 from .budget import canvas_problem
 

@@ -8,7 +8,7 @@ from collections.abc import Sequence
 from pydantic import model_validator
 
 from registry import ConfigModel
-from tp_plugin.data.types import CLASS_NAMES
+from tp_plugin.data.grid import CLASS_NAMES
 
 DEFAULT_CLASS_PRIOR = (0.99, 0.007, 0.001, 0.002)
 

@@ -9,7 +9,7 @@ from typing import Any, ClassVar, TypeAlias
 from pydantic import Field, ModelWrapValidatorHandler, PrivateAttr, model_validator
 
 from registry import ConfigModel
-from tp_plugin.data.types import BevGrid
+from tp_plugin.data.grid import BevGrid
 
 # a ZOD-like motion range per scan, used to size the conv variant's reach
 MAX_FORWARD_M = 3.0  # 30 m/s at 10 Hz

@@ -7,7 +7,7 @@ from typing import Literal
 from pydantic import Field, model_validator
 
 from registry import Component
-from tp_plugin.data.types import BevGrid
+from tp_plugin.data.grid import BevGrid
 from tp_plugin.registries import HEADS, MEMORY, MODELS, MOTION
 
 from ..backbone_config import output_stride

@@ -1,8 +1,8 @@
 """Reduced precision against FP32: hidden-state drift over long streams, and FP16 detections for `tp eval`.
 
     # drift of the FP16 copy and of the INT8 export's dense.onnx against FP32, state carried by each
-    python benchmarks/bench_precision.py drift --fp32 tp-lite --int8 tp-int8 --frames 60 --streams 3 \
-        --plot docs/img/precision_drift.png
+    python benchmarks/bench_precision.py drift --fp32 tp-lite --int8 "INT8=tp-int8" \
+        --int8 "INT8 all=tp-int8-all" --frames 60 --streams 3 --plot docs/img/precision_drift.png
     # FP16 detections on a recorded drive (then: tp eval --gt DRIVE/ground_truth.jsonl --pred pred_fp16.jsonl)
     python benchmarks/bench_precision.py fp16-predictions --fp32 tp-lite --scans test100 --out pred_fp16.jsonl
 
@@ -40,23 +40,25 @@ def drift(args: argparse.Namespace) -> None:
     scores: dict[str, float] = {}
     with tempfile.TemporaryDirectory() as tmp:
         variants = {"FP16": fp16_copy(fp32 / "dense.onnx", Path(tmp) / "dense16.onnx")}
-        if args.int8:
-            variants["INT8"] = Path(args.int8) / "dense.onnx"
+        for spec in args.int8 or []:
+            label, _, folder = spec.rpartition("=")
+            variants[label or f"INT8 ({Path(folder).name})"] = Path(folder) / "dense.onnx"
         for label, path in variants.items():
-            result = compare_streams(fp32, path, "int8" if label == "INT8" else "fp16", streams, threads=args.threads)
+            result = compare_streams(fp32, path, "fp16" if label == "FP16" else "int8", streams, threads=args.threads)
             curves[label] = np.asarray(result.state_drift).reshape(args.streams, args.frames)
             scores[label] = result.worst_score
     frames = [f for f in CHECKPOINTS if f <= args.frames]
     print(f"Hidden-state drift ||h - h_fp32|| / ||h_fp32|| by frame, median (max) over {args.streams} streams "
-          f"of {args.frames} frames\n")
-    print("| variant | " + " | ".join(f"frame {f}" for f in frames) + " | growth after frame 10 | worst score change |")
+          f"of {args.frames} frames; growth = the largest median after frame 10 / the median at frame 10\n")
+    print("| variant | " + " | ".join(f"frame {f}" for f in frames)
+          + " | growth after frame 10 | worst score change |")
     print("|---|" + "---:|" * (len(frames) + 2))
     for label, c in curves.items():
         cells = [f"{np.median(c[:, f - 1]):.4f} ({c[:, f - 1].max():.4f})" for f in frames]
-        tail = c[:, 10:] if args.frames > 10 else c
-        growth = float(tail.max() / max(np.median(c[:, 9]) if args.frames >= 10 else c.max(), 1e-12))
-        print(f"| {label} | " + " | ".join(cells) + f" | max after 10 / median at 10 = {growth:.2f} | "
-              f"{scores[label]:.3f} |")
+        medians = np.median(c, axis=0)
+        at10 = max(float(medians[min(9, args.frames - 1)]), 1e-12)
+        growth = float(medians[10:].max() / at10) if args.frames > 10 else 1.0
+        print(f"| {label} | " + " | ".join(cells) + f" | {growth:.2f} | {scores[label]:.3f} |")
     if args.plot:
         import matplotlib
 
@@ -106,7 +108,8 @@ def main() -> None:
     sub = parser.add_subparsers(dest="command", required=True)
     d = sub.add_parser("drift", help="hidden-state drift of FP16 and INT8 against FP32 over long streams")
     d.add_argument("--fp32", required=True, help="a FP32 `tp export` folder of a recurrent model")
-    d.add_argument("--int8", default=None, help="its `tp export --int8` folder")
+    d.add_argument("--int8", action="append", metavar="[LABEL=]DIR",
+                   help="a `tp export --int8` folder of the same model (repeatable)")
     d.add_argument("--frames", type=int, default=60)
     d.add_argument("--streams", type=int, default=3)
     d.add_argument("--seed", type=int, default=0)

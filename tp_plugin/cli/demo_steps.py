@@ -123,14 +123,19 @@ class Demo:
     def _export(self, model: Any, entry: Any) -> tuple[Any, str]:
         from .export_cmd import ship
 
-        t0 = self._step(3, f"exporting encoder.onnx + dense.onnx and linting dense.onnx for {d.TARGET}")
+        t0 = self._step(3, f"exporting encoder.onnx + dense.onnx, linting dense.onnx for {d.TARGET}, checking "
+                           "its FP16 copy against FP32 (the DLA has no FP32)")
         result = ship(model, self.out / "export", target=d.TARGET, preset=entry.preset, checkpoint=entry.path,
                       weights=entry.name)
         from constraints.formats import report_to_text
+        from tp_plugin.export.precision import describe
 
         lint_text = report_to_text(result.report)
         write_text_atomic(self.out / "lint_dense.txt", lint_text + "\n")
         print("      " + lint_text.splitlines()[0])
+        for record in result.manifest.parity or []:
+            if record.precision == "fp16":
+                print("      " + describe(record))
         self._done("export", t0)
         return result, lint_text
 

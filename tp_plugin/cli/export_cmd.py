@@ -50,6 +50,9 @@ def register(sub: Any) -> None:
     q.add_argument("--calib-method", choices=["entropy", "percentile", "minmax"], default=None,
                    help="how tensor ranges come from the calibration data (default minmax)")
     q.add_argument("--calib-seed", type=int, default=None, help="seed of the synthetic calibration scenes (default 0)")
+    q.add_argument("--int8-fp16", default=None, metavar="MODULES",
+                   help="comma-separated submodules kept FP16 inside the INT8 graph (default motion: "
+                        "TimePillars' motion compensation; e.g. motion,memory; 'none' quantizes everything)")
     q.add_argument("--int8-state", choices=["int8", "fp16"], default=None,
                    help="TimePillars' hidden state at the graph boundary: quantized, or kept FP16 (default fp16)")
     p.set_defaults(func=run)
@@ -144,7 +147,7 @@ def calibration_spec(args: argparse.Namespace) -> Any:
     """The CalibrationSpec of --int8 and its --calib* flags (None without --int8); CLIError on a bad combination."""
     given = [f for f, v in (("--calib", args.calib), ("--calib-frames", args.calib_frames),
                             ("--calib-method", args.calib_method), ("--calib-seed", args.calib_seed),
-                            ("--int8-state", args.int8_state)) if v is not None]
+                            ("--int8-state", args.int8_state), ("--int8-fp16", args.int8_fp16)) if v is not None]
     if not args.int8:
         if given:
             raise CLIError(f"{given[0]} needs --int8")
@@ -155,8 +158,11 @@ def calibration_spec(args: argparse.Namespace) -> Any:
         raise CLIError(f"--calib {args.calib}: not 'synthetic' and not a folder")
     from tp_plugin.export.quantize import CalibrationError, CalibrationSpec
 
-    values = {"source": args.calib, "frames": args.calib_frames, "method": args.calib_method,
-              "seed": args.calib_seed, "state": args.int8_state}
+    values: dict[str, Any] = {"source": args.calib, "frames": args.calib_frames, "method": args.calib_method,
+                              "seed": args.calib_seed, "state": args.int8_state}
+    if args.int8_fp16 is not None:
+        modules = [m.strip() for m in args.int8_fp16.split(",")]
+        values["fp16_modules"] = () if modules == ["none"] else tuple(modules)
     try:
         return CalibrationSpec(**{k: v for k, v in values.items() if v is not None})
     except CalibrationError as exc:
@@ -243,6 +249,8 @@ def format_result(result: Any, name: str, preset: str | None) -> str:
     if m.calibration is not None:
         c = m.calibration
         state = f", hidden state {c.state} at the graph boundary" if c.state else ""
+        if c.fp16_tensors:
+            state += f", {', '.join(c.fp16_modules)} kept FP16 ({c.fp16_tensors} tensors)"
         lines.append(f"INT8: dense.onnx is a Q/DQ graph ({c.qdq_pairs} Q/DQ pairs, {c.aligned_groups} range groups "
                      f"aligned), calibrated {c.method} on {c.frames} frames of {c.source}{state}; ranges in "
                      f"{c.ranges_file}")

@@ -264,7 +264,8 @@ def _quantize(model: DetectorModule, folder: Path, spec: CalibrationSpec, target
                       DENSE_FILE)
     report.raise_for_verdict()
     record = CalibrationRecord.model_validate({**spec.record(), "frames": result.frames, "state": result.state,
-                                               "qdq_pairs": result.qdq_pairs, "aligned_groups": result.aligned_groups})
+                                               "qdq_pairs": result.qdq_pairs, "aligned_groups": result.aligned_groups,
+                                               "fp16_tensors": result.fp16_tensors})
     check = variant_record(compared, len(scans), None, INT8_SCORE_TOLERANCE,
                            INT8_STATE_DRIFT_TOLERANCE if compared.state_drift else None)
     return record, report, check

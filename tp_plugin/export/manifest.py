@@ -173,6 +173,8 @@ class CalibrationRecord(_Strict):
     method: Literal["entropy", "percentile", "minmax"]
     seed: int
     state: Literal["int8", "fp16"] | None
+    fp16_modules: list[str] = Field(default_factory=list)
+    fp16_tensors: NonNegativeInt = 0
     sequence_length: PositiveInt | None = None
     split: str | None = None
     data_preset: str | None = None

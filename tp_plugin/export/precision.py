@@ -45,12 +45,13 @@ INT8_SCORE_TOLERANCE = 0.6
 """INT8 against FP32: the largest change of any class score tolerated by the export check.
 
 Set from the measurements in docs/benchmarks.md ("Reduced precision"): over three 60-frame test streams
-of the shipped TimePillars the largest single-cell change was 0.48 (PointPillars 0.23 on 10 frames); a
-broken calibration (e.g. unaligned or clipped ranges) moves scores by ~1."""
+of the shipped TimePillars the largest single-cell change was 0.37 with the default mixed precision and
+0.41 all-INT8 (PointPillars 0.23 on 10 frames), while the detection metrics moved by +0.005 and -0.04 mAP;
+a broken calibration (unaligned or clipped ranges) moves scores by ~1."""
 INT8_STATE_DRIFT_TOLERANCE = 0.75
 """INT8 against FP32: the largest relative L2 difference of the carried hidden state over the stream.
 
-Measured: 0.35 on the first frame, flat at 0.55-0.57 from frame 20 to 60, 0.68 at worst (three streams)."""
+Measured over three 60-frame streams: at most 0.41 (default, flat from frame 5) and 0.58 (all-INT8, rising)."""
 
 
 def fp16_copy(dense_path: str | os.PathLike[str], out_path: str | os.PathLike[str]) -> Path:

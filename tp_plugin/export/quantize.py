@@ -13,11 +13,13 @@
    weights, per-tensor activations; and the per-tensor dynamic-range file (tensor name -> absolute
    range) for tools that set ranges themselves (TensorRT's setDynamicRange, trtexec --calib).
 
-The head maps (``cls_logits``, ``box``) always leave the graph unquantized. The hidden state of a
-recurrent graph crosses the graph boundary every frame: `state="int8"` quantizes ``h_prev`` where it
-enters and ``h_new`` where it leaves (the state is stored and re-quantized as INT8 every frame);
-`state="fp16"` keeps both unquantized at the boundary (on the DLA they stay FP16; onnxruntime's CPU
-runs them in FP32), while the layers reading them stay INT8.
+Mixed precision: the tensors of `fp16_modules` (default TimePillars' motion compensation) keep no
+Q/DQ, so those layers run in FP16 inside the INT8 build (measured: all-INT8 TimePillars loses 0.049
+mAP, INT8 with an FP16 motion compensation none). The head maps (``cls_logits``, ``box``) always
+leave the graph unquantized. The hidden state crosses the graph boundary every frame: `state="int8"`
+quantizes ``h_prev`` where it enters and ``h_new`` where it leaves (the state is stored and
+re-quantized as INT8 every frame); `state="fp16"` keeps both unquantized at the boundary (on the DLA
+they stay FP16; onnxruntime's CPU runs them in FP32), while INT8 layers reading them keep their own Q/DQ.
 """
 
 from __future__ import annotations
@@ -39,7 +41,13 @@ CalibMethod = Literal["entropy", "percentile", "minmax"]
 StatePrecision = Literal["int8", "fp16"]
 CALIB_METHODS: tuple[CalibMethod, ...] = ("entropy", "percentile", "minmax")
 DEFAULT_STATE: StatePrecision = "fp16"
-"""The measured default for TimePillars' state boundary (docs/benchmarks.md, "INT8")."""
+"""The measured default for TimePillars' state boundary (docs/benchmarks.md, "Reduced precision")."""
+DEFAULT_FP16_MODULES: tuple[str, ...] = ("motion",)
+"""Submodules of the dense part kept in FP16 inside the INT8 graph (mixed precision; absent ones are ignored).
+
+Measured on the shipped TimePillars (docs/benchmarks.md, "Reduced precision"): all-INT8 loses 0.049 mAP;
+with the motion compensation in FP16 it loses none (0.566 against FP32 0.559), with the ConvGRU in FP16
+instead 0.043. The quantized interpolation ramps and gates of the warp are what moves the memory."""
 RANGES_FILE = "dense.ranges.json"
 ELEMENTWISE = ("Add", "Sub", "Mul", "Max", "Min", "Sum", "Div", "Pow")
 POOLING = ("MaxPool", "AveragePool")
@@ -67,6 +75,7 @@ class CalibrationSpec:
     method: CalibMethod = "minmax"
     seed: int = 0
     state: StatePrecision = DEFAULT_STATE
+    fp16_modules: tuple[str, ...] = DEFAULT_FP16_MODULES
     sequence_length: int = 16
     split: str = "train"
     data_preset: str = "paper"
@@ -81,10 +90,14 @@ class CalibrationSpec:
             raise CalibrationError(f"state precision {self.state!r} is not 'int8' or 'fp16'")
         if not 50.0 < self.percentile <= 100.0:
             raise CalibrationError(f"percentile must be in (50, 100], got {self.percentile}")
+        bad = [m for m in self.fp16_modules if not m or not all(part.isidentifier() for part in m.split("."))]
+        if bad:
+            raise CalibrationError(f"FP16 module {bad[0]!r} is not a module path (e.g. 'memory', 'motion')")
 
     def record(self) -> dict[str, Any]:
         """What the manifest records of the calibration."""
         data = asdict(self)
+        data["fp16_modules"] = list(self.fp16_modules)
         if self.source != "synthetic":
             data["source"] = Path(self.source).name
             for key in ("sequence_length", "split", "data_preset"):
@@ -229,6 +242,22 @@ def align(ranges: dict[str, tuple[float, float]], groups: Sequence[set[str]]) ->
     return out
 
 
+def module_tensors(model: Any, modules: Sequence[str], root: str = "dense") -> set[str]:
+    """The non-constant tensors read or written by the nodes of the named submodules (``root.<module>``).
+
+    The module of a node is the torch module path the dynamo exporter records in its
+    ``pkg.torch.onnx.name_scopes`` metadata (e.g. ['', 'dense', 'dense.memory', ...]).
+    """
+    constants = {init.name for init in model.graph.initializer}
+    prefixes = tuple(f"{root}.{m}" for m in modules)
+    out: set[str] = set()
+    for node in model.graph.node:
+        scopes = next((p.value for p in node.metadata_props if p.key == "pkg.torch.onnx.name_scopes"), "")
+        if any(f"'{p}'" in scopes or f"'{p}." in scopes for p in prefixes):
+            out |= {t for t in (*node.input, *node.output) if t and t not in constants}
+    return out
+
+
 def derived_only(model: Any, sources: Sequence[str]) -> list[str]:
     """Names of the nodes whose every non-constant input derives from `sources` alone (e.g. the ego map)."""
     constants = {init.name for init in model.graph.initializer}
@@ -337,6 +366,7 @@ class QuantizeResult:
     qdq_pairs: int
     aligned_groups: int
     state: StatePrecision | None
+    fp16_tensors: int = 0
 
 
 def quantize_dense(fp32_dir: str | os.PathLike[str], out_dir: str | os.PathLike[str], spec: CalibrationSpec,
@@ -356,14 +386,19 @@ def quantize_dense(fp32_dir: str | os.PathLike[str], out_dir: str | os.PathLike[
         work = Path(tmp)
         ranges = calibrate(dense_path, iter(counter), spec, work)
         fp32 = onnx.load(str(dense_path))
-        groups = alignment_groups(fp32)
+        state: StatePrecision | None = spec.state if recurrent else None
+        island = module_tensors(fp32, spec.fp16_modules) - {"cls_logits", "box"}
+        if state == "int8":
+            island -= {"h_prev", "h_new"}  # the state boundary stays quantized as asked
+        # the groups the DLA needs equal, among the tensors that stay INT8
+        groups = [g - island for g in alignment_groups(fp32) if len(g - island) > 1]
         ranges = align(ranges, groups)
         qdq_path = work / "dense.qdq.onnx"
         write_qdq(dense_path, qdq_path, ranges, spec.method, work)
         model = onnx.load(str(qdq_path))
-    state: StatePrecision | None = spec.state if recurrent else None
     # the head maps leave the graph unquantized (FP16 on the DLA): decode reads logits and box values
-    unquantize_boundary(model, ("cls_logits", "box", *(("h_prev", "h_new") if state == "fp16" else ())))
+    unquantize_boundary(model, ("cls_logits", "box", *(("h_prev", "h_new") if state == "fp16" else ()),
+                                *sorted(island - {"h_prev", "h_new"})))
     onnx.checker.check_model(model)
     out = out_dir / "dense.onnx"
     tmp_out = out.with_name(f".{out.name}.tmp")
@@ -375,7 +410,7 @@ def quantize_dense(fp32_dir: str | os.PathLike[str], out_dir: str | os.PathLike[
     write_text_atomic(ranges_file, json.dumps({"format": "tp-plugin-ranges", "format_version": 1,
                                                "method": spec.method, "frames": counter.count,
                                                "ranges": absolute}, indent=1) + "\n")
-    return QuantizeResult(out, ranges_file, counter.count, pairs, len(groups), state)
+    return QuantizeResult(out, ranges_file, counter.count, pairs, len(groups), state, len(island))
 
 
 def quantized_ranges(model: Any) -> dict[str, float]:

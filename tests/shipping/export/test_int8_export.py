@@ -281,3 +281,38 @@ def test_unquantize_boundary_keeps_the_pair_for_readers_inside_the_graph():
     assert got == [("Relu", ["x"], ["y"]), ("QuantizeLinear", ["y", "s", "z"], ["tq"]),
                    ("DequantizeLinear", ["tq", "s", "z"], ["y_dequantized"]), ("Relu", ["y_dequantized"], ["w"])]
     onnx.checker.check_model(model)
+
+
+def test_fp16_modules_keep_no_qdq_and_all_int8_does(exported, int8_export, tmp_path):
+    """The default FP16 island (TimePillars' motion compensation) has no Q/DQ; fp16_modules=() quantizes it."""
+    from tp_plugin.export.quantize import DEFAULT_FP16_MODULES, module_tensors
+
+    model, fp32, folder = int8_export
+    island = module_tensors(onnx.load(str(fp32 / "dense.onnx")), DEFAULT_FP16_MODULES) - {"h_prev", "h_new"}
+    assert island
+    mixed = onnx.load(str(folder / "dense.onnx"))
+    assert not island & {n.input[0] for n in mixed.graph.node if n.op_type == "QuantizeLinear"}
+    record = load_manifest(folder).calibration
+    assert record is not None and record.fp16_modules == list(DEFAULT_FP16_MODULES) and record.fp16_tensors > 0
+    out = tmp_path / "all-int8"
+    export(model, out, preset="tiny", int8=CalibrationSpec(**SPEC, fp16_modules=()), parity_steps=0)
+    full = onnx.load(str(out / "dense.onnx"))
+    assert island & {n.input[0] for n in full.graph.node if n.op_type == "QuantizeLinear"}
+    assert load_manifest(out).calibration.fp16_tensors == 0  # type: ignore[union-attr]
+
+
+def test_module_tensors_reads_the_exporters_name_scopes():
+    from tp_plugin.export.quantize import module_tensors
+
+    def node(op, ins, outs, scopes):
+        n = helper.make_node(op, ins, outs)
+        n.metadata_props.add(key="pkg.torch.onnx.name_scopes", value=str(scopes))
+        return n
+
+    nodes = [node("Relu", ["x"], ["a"], ["", "dense", "dense.backbone"]),
+             node("Relu", ["a"], ["b"], ["", "dense", "dense.motion", "dense.motion.stages.x.0"]),
+             node("Relu", ["b"], ["c"], ["", "dense", "dense.motion_extra"])]
+    vi = [helper.make_tensor_value_info(n, TensorProto.FLOAT, [1]) for n in ("x", "c")]
+    model = helper.make_model(helper.make_graph(nodes, "g", vi[:1], vi[1:]))
+    assert module_tensors(model, ("motion",)) == {"a", "b"}
+    assert module_tensors(model, ("backbone", "motion_extra")) == {"x", "a", "b", "c"}

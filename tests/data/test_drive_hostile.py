@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import pickle
 import warnings
 from pathlib import Path
@@ -141,7 +140,9 @@ def _npz(path: Path) -> None:
     ("write", "words"),
     [
         (_object_array, "it holds Python objects, which are never loaded"),
-        (lambda p: p.write_bytes(os.urandom(256)), "it does not start with the .npy header"),
+        # seeded junk whose first byte is no file magic (random bytes that start with 0x80 read as a pickle)
+        (lambda p: p.write_bytes(b"\x01" + np.random.default_rng(0).bytes(255)),
+         "it does not start with the .npy header"),
         (lambda p: p.write_bytes(pickle.dumps([1.0, 2.0])), "a Python pickle, which is never loaded"),
         (_npz, "a zip archive (.npz?), not a single .npy array"),
         (_cut_short, "the file is cut short or damaged (its header promises float32 (500, 4))"),

@@ -24,8 +24,11 @@ they stay FP16; onnxruntime's CPU runs them in FP32), while INT8 layers reading 
 
 from __future__ import annotations
 
+import contextlib
+import io
 import itertools
 import json
+import logging
 import os
 import tempfile
 from collections.abc import Iterable, Iterator, Sequence
@@ -382,7 +385,7 @@ def quantize_dense(fp32_dir: str | os.PathLike[str], out_dir: str | os.PathLike[
     recurrent = manifest.runtime.state == "hidden"
     dense_path = fp32_dir / "dense.onnx"
     counter = _Counter(dense_feeds(fp32_dir, calibration_streams(spec, manifest.runtime.grid), threads))
-    with tempfile.TemporaryDirectory(prefix="tp-calib-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="tp-calib-") as tmp, _quiet_quantizer():
         work = Path(tmp)
         ranges = calibrate(dense_path, iter(counter), spec, work)
         fp32 = onnx.load(str(dense_path))
@@ -411,6 +414,19 @@ def quantize_dense(fp32_dir: str | os.PathLike[str], out_dir: str | os.PathLike[
                                                "method": spec.method, "frames": counter.count,
                                                "ranges": absolute}, indent=1) + "\n")
     return QuantizeResult(out, ranges_file, counter.count, pairs, len(groups), state, len(island))
+
+
+@contextlib.contextmanager
+def _quiet_quantizer() -> Iterator[None]:
+    """Silence onnxruntime.quantization's advice on the root logger and its calibrator's progress prints."""
+    root = logging.getLogger()
+    level = root.level
+    root.setLevel(logging.ERROR)
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):
+            yield
+    finally:
+        root.setLevel(level)
 
 
 def quantized_ranges(model: Any) -> dict[str, float]:

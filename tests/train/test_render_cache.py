@@ -183,3 +183,11 @@ def test_bad_arguments(ds, tmp_path: Path) -> None:
         cache.frame(len(ds), 1)
     with pytest.raises(TypeError, match="integer"):
         cache.frame(1.0, 1)  # type: ignore[arg-type]
+
+
+def test_negative_index_counts_from_the_end_like_the_dataset(ds, tmp_path: Path) -> None:
+    """The cache takes the dataset's index rules (tp_plugin.data.types.dataset_index): -1 is the last frame."""
+    cache = RenderCache(ds, tmp_path)
+    assert cache.frame_dir(-1) == cache.frame_dir(len(ds) - 1)
+    with pytest.raises(IndexError, match="out of range"):
+        cache.frame_dir(-len(ds) - 1)

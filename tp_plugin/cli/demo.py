@@ -51,6 +51,10 @@ def _check_out(out: Path) -> None:
     """DIR must be absent, empty or an earlier demo's output (only the demo's own files are replaced)."""
     if out.exists() and not out.is_dir():
         raise CLIError(f"--out {out}: exists and is not a directory")
+    here = Path.cwd().resolve()
+    if out.is_dir() and (out.resolve() == here or out.resolve() in here.parents):
+        # the finished folder replaces DIR by a rename: the current folder would vanish under the shell
+        raise CLIError(f"--out {out}: is the current folder or holds it; give a folder inside it, e.g. --out tp-demo")
     if out.is_dir():
         foreign = sorted(p.name for p in out.iterdir() if p.name not in OUTPUTS)
         if foreign:

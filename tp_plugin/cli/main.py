@@ -61,11 +61,14 @@ def main(argv: list[str] | None = None) -> int:
         from constraints.cli import main as lint_main
 
         return lint_main(arguments[1:])
-    parser = make_parser(arguments[0] if arguments and arguments[0] in COMMANDS else None)
-    try:
+    try:  # a Ctrl-C while the parser is built or reads the arguments ends like one during a command
+        parser = make_parser(arguments[0] if arguments and arguments[0] in COMMANDS else None)
         args = parser.parse_args(arguments)
     except SystemExit as exc:  # --help and --version (0), usage errors (2): a return code, as for commands
         return exc.code if isinstance(exc.code, int) else 2
+    except KeyboardInterrupt:
+        print("tp: interrupted", file=sys.stderr)
+        return 130
     if getattr(args, "func", None) is None:
         parser.print_help()
         return 2

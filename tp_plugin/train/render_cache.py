@@ -38,7 +38,7 @@ import numpy as np
 
 from tp_plugin.atomic import write_bytes_atomic, write_text_atomic
 from tp_plugin.data.synthetic import Scene, SyntheticDataset
-from tp_plugin.data.types import Boxes, Frame, Scan
+from tp_plugin.data.types import Boxes, Frame, Scan, dataset_index
 
 if TYPE_CHECKING:
     from numpy.typing import ArrayLike
@@ -126,12 +126,8 @@ class RenderCache:
 
     # -- paths ----------------------------------------------------------------------------------
     def _checked_index(self, index: int) -> int:
-        n = len(self.dataset)
-        if isinstance(index, bool) or not isinstance(index, (int, np.integer)):
-            raise TypeError(f"cache index must be an integer, got {type(index).__name__}")
-        if not 0 <= int(index) < n:
-            raise IndexError(f"index {index} is out of range: the dataset has {n} frames")
-        return int(index)
+        """The dataset's own index rules (negative counts from the end), so cache and dataset agree."""
+        return dataset_index(index, len(self.dataset))
 
     def frame_dir(self, index: int) -> Path:
         """The folder of frame `index`."""

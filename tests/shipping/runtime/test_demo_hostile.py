@@ -74,3 +74,19 @@ def test_a_finished_demo_replaces_the_earlier_folder_at_once(tmp_path, monkeypat
     assert main(["demo", "--out", str(out), "--frames", "1"]) == 0
     assert sorted(p.name for p in tmp_path.iterdir()) == ["demo"]
     assert sorted(p.name for p in out.iterdir()) == ["summary.json"]
+
+
+@pytest.mark.parametrize("where", [".", ".."])
+def test_demo_refuses_the_current_folder_or_one_holding_it(where, tmp_path, monkeypatch, capsys):
+    """The finished demo folder replaces --out by a rename: the shell's folder must not vanish under it."""
+    from tp_plugin.cli.main import main
+
+    here = tmp_path / "tp-demo"  # an earlier demo's (empty) folder: otherwise a valid --out
+    here.mkdir()
+    monkeypatch.chdir(here)
+    target = here if where == "." else tmp_path
+    before = sorted(p.name for p in target.iterdir())
+    assert main(["demo", "--out", where]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "is the current folder or holds it" in err
+    assert here.is_dir() and sorted(p.name for p in target.iterdir()) == before

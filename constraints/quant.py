@@ -147,18 +147,19 @@ def _int_type(index: GraphIndex, i: int) -> int:
     return known or (index.tensor(zero).elem_type if zero else 0)
 
 
+def _uses(index: GraphIndex, i: int) -> list[tuple[str, int]]:
+    """(consumer op_type, input position) of every use of node `i`'s output; ("", -1) for a graph output."""
+    node = index.nodes[i]
+    if not node.output:
+        return []
+    uses = [(index.nodes[c].op_type, k) for c in index.consumers.get(node.output[0], [])
+            for k, name in enumerate(index.nodes[c].input) if name == node.output[0]]
+    return uses + ([("", -1)] if node.output[0] in index.outputs else [])
+
+
 def _slots(index: GraphIndex, i: int) -> set[int]:
     """Input positions at which the output of node `i` feeds Conv/ConvTranspose nodes ({-1}: any other use)."""
-    node = index.nodes[i]
-    slots: set[int] = set()
-    for c in index.consumers.get(node.output[0], []) if node.output else []:
-        consumer = index.nodes[c]
-        for k, name in enumerate(consumer.input):
-            if name == node.output[0]:
-                slots.add(k if consumer.op_type in _WEIGHT_OPS and k in (1, 2) else -1)
-    if node.output and node.output[0] in index.outputs:
-        slots.add(-1)
-    return slots
+    return {k if op in _WEIGHT_OPS and k in (1, 2) else -1 for op, k in _uses(index, i)}
 
 
 def _check_qdq(out: _Out, i: int) -> None:
@@ -219,14 +220,7 @@ def _output_channel_axes(index: GraphIndex, i: int) -> set[int]:
     ONNX lays Conv weights out (M, C/g, kH, kW) and ConvTranspose weights (C, M/g, kH, kW): the output
     channels are axis 0 and axis 1; a bias is 1-D (axis 0).
     """
-    node = index.nodes[i]
-    axes: set[int] = set()
-    for c in index.consumers.get(node.output[0], []) if node.output else []:
-        consumer = index.nodes[c]
-        for k, name in enumerate(consumer.input):
-            if name == node.output[0]:
-                axes.add(1 if consumer.op_type == "ConvTranspose" and k == 1 else 0)
-    return axes
+    return {1 if op == "ConvTranspose" and k == 1 else 0 for op, k in _uses(index, i) if k >= 0}
 
 
 def _unknown(out: _Out, i: int, what: str) -> None:

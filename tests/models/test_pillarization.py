@@ -229,3 +229,26 @@ def test_range_aware_subsampling_thins_near_points_first() -> None:
     assert mask.sum() == 100  # fewer points than N_t: padded as before
     with pytest.raises(ValueError, match="subsample mode"):
         match_point_count(pts, 10, mode="nearest")
+
+
+@pytest.mark.parametrize("x_range", [(0.0, 120.0), (-np.inf, np.inf)])
+def test_prepare_points_equals_filter_then_match_on_hostile_clouds(x_range):
+    """The evaluation path (finite-range shortcut, stride through the kept indices) equals filter-then-match."""
+    from tp_plugin.models.pillars import check_cloud
+
+    grid = BevGrid(x_range, (-40.0, 40.0), (-3.0, 5.0), 0.4)
+    rng = np.random.default_rng(3)
+    cloud = rng.normal(0.0, 60.0, (20000, 6)).astype(np.float32)
+    cloud[rng.random(20000) < 0.05, 2] = np.nan
+    cloud[rng.random(20000) < 0.02, 0] = -np.inf
+    cloud[rng.random(20000) < 0.02, 3] = np.inf
+    for dims in (4, 5):
+        flat = check_cloud(cloud, dims)
+        keep = np.isfinite(flat).all(axis=1)
+        for lo_hi, col in ((grid.x_range, 0), (grid.y_range, 1), (grid.z_range, 2)):
+            with np.errstate(invalid="ignore"):
+                keep &= (flat[:, col] >= lo_hi[0]) & (flat[:, col] < lo_hi[1])
+        for n_points in (500, 8000, 30000):
+            got = prepare_points(cloud, grid, n_points, dims)
+            want = match_point_count(flat[keep], n_points)
+            assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])

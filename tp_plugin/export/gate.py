@@ -31,11 +31,13 @@ from .manifest import (
     Versions,
     file_entries,
     sha256_file,
+    shipped_files,
 )
 from .staging import StagedDir
 
 if TYPE_CHECKING:
     from constraints import Report
+    from tp_plugin.data.types import Scan
     from tp_plugin.models.protocol import DetectorModule
 
     from .quantize import CalibrationSpec
@@ -155,6 +157,8 @@ def export(
         raise ValueError("init_seed marks untrained weights; it cannot come with a checkpoint or weights")
     from constraints import lint
 
+    from .parity import synthetic_scans
+
     name, config = model_identity(model)
     staged = StagedDir(out)
     with staged as staging:
@@ -186,15 +190,16 @@ def export(
         )
         manifest = ExportManifest(files=file_entries(staging), **fields)
         manifest.write(staging)  # the FP32 folder: the runtime the checks and the calibration stream through
-        checks = (_precision_checks(model, staging, target, parity_steps, threads, enforce_fp16=init_seed is None)
+        # one synthetic stream (seed 1) for every check; the INT8 check runs on one scan at least
+        scans = synthetic_scans(model, max(parity_steps, 1), seed=1) if parity_steps > 0 or int8 else []
+        checks = (_precision_checks(model, staging, target, scans, threads, enforce_fp16=init_seed is None)
                   if parity_steps > 0 else [])
         if int8 is not None:
-            calibration, report, int8_check = _quantize(model, staging, int8, target, allow_gpu_fallback,
-                                                        parity_steps, threads)
+            calibration, report, int8_check = _quantize(staging, int8, target, allow_gpu_fallback, scans, threads)
             checks.append(int8_check)
             fields.update(precision="int8", calibration=calibration, lint=LintRecord.model_validate(
                 lint_summary(report)))
-        manifest = ExportManifest(files=file_entries(staging, manifest_files(int8 is not None)),
+        manifest = ExportManifest(files=file_entries(staging, shipped_files(int8 is not None)),
                                   parity=[ParityRecord.model_validate(c) for c in checks] if checks else None,
                                   **fields)
         failed = [c for c in manifest.parity or [] if not c.passed and c.enforced]
@@ -207,12 +212,7 @@ def export(
     return ExportResult(directory, manifest, report, encoder_report, graphs)
 
 
-def manifest_files(int8: bool) -> tuple[str, ...]:
-    """The files an export ships besides manifest.json."""
-    return (ENCODER_FILE, DENSE_FILE) + ((RANGES_FILE,) if int8 else ())
-
-
-def _precision_checks(model: DetectorModule, folder: Path, target: str, steps: int, threads: int | None,
+def _precision_checks(model: DetectorModule, folder: Path, target: str, scans: list[Scan], threads: int | None,
                       enforce_fp16: bool = True) -> list[dict[str, Any]]:
     """FP32 parity against torch, then the FP16 copy of dense.onnx against FP32.
 
@@ -221,7 +221,7 @@ def _precision_checks(model: DetectorModule, folder: Path, target: str, steps: i
     """
     from constraints.targets import load_target
 
-    from .parity import check_parity, synthetic_scans
+    from .parity import check_parity
     from .precision import (
         FP16_SCORE_TOLERANCE,
         FP16_TOLERANCE,
@@ -232,11 +232,10 @@ def _precision_checks(model: DetectorModule, folder: Path, target: str, steps: i
         variant_record,
     )
 
-    scans = synthetic_scans(model, steps, seed=1)
     fp32 = fp32_record(check_parity(model, folder, scans, threads=threads))
     with tempfile.TemporaryDirectory(prefix="tp-fp16-") as tmp:
         half = fp16_copy(folder / DENSE_FILE, Path(tmp) / DENSE_FILE)
-        result = compare_random(folder / DENSE_FILE, half, model, "fp16", threads=threads)
+        result = compare_random(folder, half, model, "fp16", threads=threads)
         result = compare_streams(folder, half, "fp16", [scans], threads=threads, result=result)
     fp16 = variant_record(result, len(scans), FP16_TOLERANCE, FP16_SCORE_TOLERANCE, None)
     if not (enforce_fp16 and load_target(target).is_dla):
@@ -244,19 +243,17 @@ def _precision_checks(model: DetectorModule, folder: Path, target: str, steps: i
     return [fp32, fp16]
 
 
-def _quantize(model: DetectorModule, folder: Path, spec: CalibrationSpec, target: str, allow_gpu_fallback: bool,
-              steps: int, threads: int | None) -> tuple[CalibrationRecord, Report, dict[str, Any]]:
+def _quantize(folder: Path, spec: CalibrationSpec, target: str, allow_gpu_fallback: bool, scans: list[Scan],
+              threads: int | None) -> tuple[CalibrationRecord, Report, dict[str, Any]]:
     """Calibrate and write the Q/DQ dense.onnx over the FP32 one, lint it, check it against FP32."""
     from constraints import lint
 
-    from .parity import synthetic_scans
     from .precision import INT8_SCORE_TOLERANCE, INT8_STATE_DRIFT_TOLERANCE, compare_streams, variant_record
     from .quantize import quantize_dense
 
     with tempfile.TemporaryDirectory(prefix=".int8-", dir=folder) as tmp:  # same file system: os.replace
         work = Path(tmp)
         result = quantize_dense(folder, work, spec, threads=threads)
-        scans = synthetic_scans(model, max(steps, 1), seed=1)
         compared = compare_streams(folder, result.graph, "int8", [scans], threads=threads)
         os.replace(result.graph, folder / DENSE_FILE)
         os.replace(result.ranges_file, folder / RANGES_FILE)

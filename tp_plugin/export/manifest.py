@@ -275,8 +275,8 @@ class ExportManifest(_Strict):
 
     @property
     def shipped_files(self) -> tuple[str, ...]:
-        """The files the folder ships besides manifest.json: the graphs, and the range file of an INT8 export."""
-        return GRAPH_FILES + ((RANGES_FILE,) if self.precision == "int8" else ())
+        """The files the folder ships besides manifest.json (`shipped_files` of its precision)."""
+        return shipped_files(self.precision == "int8")
 
     @model_serializer(mode="wrap")
     def _drop_absent(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
@@ -336,6 +336,11 @@ def validation_problems(exc: ValidationError, limit: int = 3) -> str:
         parts.append((f"{loc}: {text}" if loc else text).replace("\n", " "))
     more = f" (and {len(parts) - limit} more)" if len(parts) > limit else ""
     return "; ".join(parts[:limit]) + more
+
+
+def shipped_files(int8: bool) -> tuple[str, ...]:
+    """The files an export ships besides manifest.json: the graphs, and the range file of an INT8 export."""
+    return GRAPH_FILES + ((RANGES_FILE,) if int8 else ())
 
 
 def file_entries(folder: Path, names: tuple[str, ...] = GRAPH_FILES) -> dict[str, FileEntry]:

@@ -24,10 +24,10 @@ import numpy as np
 
 from tp_plugin.data.types import Scan
 
-from .parity import ParityCheck, compare
+from .parity import ParityCheck, ParityReport, compare
 
 if TYPE_CHECKING:
-    from tp_plugin.runtime.session import GraphSession
+    from tp_plugin.models.protocol import DetectorModule
 
     from .manifest import ParityRecord
 
@@ -96,20 +96,15 @@ class StreamComparison:
         self.score_diff.append(float(np.abs(_sigmoid(got["cls_logits"]) - _sigmoid(reference["cls_logits"])).max()))
 
 
-def _session(path: Path, spec: object, threads: int | None) -> GraphSession:
-    from tp_plugin.runtime.session import GraphSession
-
-    return GraphSession(path, spec, threads)  # type: ignore[arg-type]
-
-
 def compare_streams(fp32_dir: str | os.PathLike[str], variant: str | os.PathLike[str], precision: Precision,
                     streams: Sequence[Sequence[Scan]], threads: int | None = None,
                     result: StreamComparison | None = None) -> StreamComparison:
     """Stream scans through the FP32 export and through `variant` (a dense graph file), each with its own state."""
     from tp_plugin.runtime import StreamingDetector
+    from tp_plugin.runtime.session import GraphSession
 
     detector = StreamingDetector(fp32_dir, threads=threads)
-    other = _session(Path(variant), detector.manifest.graphs["dense.onnx"], threads)
+    other = GraphSession(Path(variant), detector.manifest.graphs["dense.onnx"], threads)
     names = [t.name for t in detector.manifest.graphs["dense.onnx"].inputs]
     outputs = [t.name for t in detector.manifest.graphs["dense.onnx"].outputs]
     result = result or StreamComparison(precision)
@@ -135,39 +130,32 @@ def compare_streams(fp32_dir: str | os.PathLike[str], variant: str | os.PathLike
     return result
 
 
-def compare_random(fp32_dense: str | os.PathLike[str], variant: str | os.PathLike[str], model: object,
+def compare_random(fp32_dir: str | os.PathLike[str], variant: str | os.PathLike[str], model: DetectorModule,
                    precision: Precision, seeds: Sequence[int] = (1, 2), threads: int | None = None,
                    result: StreamComparison | None = None) -> StreamComparison:
-    """Both dense graphs on random inputs of the export's shapes (`example_inputs` of the model)."""
-    import onnxruntime as ort
+    """The FP32 export's dense graph and `variant` on random inputs of the export's shapes (`example_inputs`)."""
+    from tp_plugin.export.manifest import load_manifest
+    from tp_plugin.runtime.session import GraphSession
 
-    from .graphs import example_inputs
+    from .graphs import DENSE_FILE, example_inputs
 
-    options = ort.SessionOptions()
-    options.log_severity_level = 3
-    if threads is not None:
-        options.intra_op_num_threads = threads
-    ref_session = ort.InferenceSession(str(fp32_dense), options, providers=["CPUExecutionProvider"])
-    var_session = ort.InferenceSession(str(variant), options, providers=["CPUExecutionProvider"])
-    names = [i.name for i in ref_session.get_inputs()]
-    outs = [o.name for o in ref_session.get_outputs()]
+    folder = Path(fp32_dir)
+    spec = load_manifest(folder).graphs[DENSE_FILE]
+    reference_graph = GraphSession(folder / DENSE_FILE, spec, threads)
+    variant_graph = GraphSession(Path(variant), spec, threads)
+    names = [t.name for t in spec.inputs]
     result = result or StreamComparison(precision)
     for seed in seeds:
-        _, dense_args = example_inputs(model, seed=seed)  # type: ignore[arg-type]
+        _, dense_args = example_inputs(model, seed=seed)
         feeds = {n: a.numpy() for n, a in zip(names, dense_args, strict=True)}
-        reference = dict(zip(outs, ref_session.run(outs, feeds), strict=True))
-        got = dict(zip(outs, var_session.run(outs, feeds), strict=True))
-        result.add(f"random seed {seed}", reference, got)
+        result.add(f"random seed {seed}", reference_graph.run(**feeds), variant_graph.run(**feeds))
     return result
 
 
 # --- the export's records ------------------------------------------------------------------------
 
-def fp32_record(report: object) -> dict[str, object]:
+def fp32_record(report: ParityReport) -> dict[str, object]:
     """The manifest's record of the FP32 parity check (onnxruntime against torch), from a ParityReport."""
-    from .parity import ParityReport
-
-    assert isinstance(report, ParityReport)
     w = report.worst
     return {"precision": "fp32", "against": "torch", "steps": report.steps, "outputs_compared": len(report.checks),
             "worst_relative": w.relative, "worst_at": f"{w.case} / {w.output}", "tolerance": report.tolerance,

@@ -55,7 +55,7 @@ RANGES_FILE = "dense.ranges.json"
 ELEMENTWISE = ("Add", "Sub", "Mul", "Max", "Min", "Sum", "Div", "Pow")
 POOLING = ("MaxPool", "AveragePool")
 SAME_SCALE = ("Slice", "Reshape", "Transpose", "Squeeze", "Unsqueeze", "Flatten", "Split", "Gather", "Identity",
-              "Resize", "MaxPool")
+              "Resize")
 """Ops onnxruntime's Q/DQ quantizer gives their input's scale on the output: they join their input's group."""
 CHUNK = 4
 """Frames per calibrator pass: onnxruntime keeps every intermediate tensor of a pass in memory."""
@@ -261,26 +261,10 @@ def module_tensors(model: Any, modules: Sequence[str], root: str = "dense") -> s
     return out
 
 
-def derived_only(model: Any, sources: Sequence[str]) -> list[str]:
-    """Names of the nodes whose every non-constant input derives from `sources` alone (e.g. the ego map)."""
-    constants = {init.name for init in model.graph.initializer}
-    derived = set(sources)
-    names = []
-    for node in model.graph.node:  # ONNX graphs are topologically sorted
-        live = [i for i in node.input if i and i not in constants]
-        if node.op_type == "Constant" or not live:
-            constants.update(node.output)
-            continue
-        if all(i in derived for i in live):
-            derived.update(node.output)
-            names.append(node.name)
-    return names
-
-
 # --- the Q/DQ graph ---------------------------------------------------------------------------------
 
 def write_qdq(dense_path: Path, out_path: Path, ranges: dict[str, tuple[float, float]], method: CalibMethod,
-              workdir: Path, exclude: Sequence[str] = ()) -> None:
+              workdir: Path) -> None:
     """onnxruntime's static Q/DQ quantization of `dense_path` with the given ranges (through its cache)."""
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.calibrate import TensorData, TensorsData, save_tensors_data
@@ -293,7 +277,7 @@ def write_qdq(dense_path: Path, out_path: Path, ranges: dict[str, tuple[float, f
     save_tensors_data(data, cache)
     quantize_static(str(dense_path), str(out_path), None, quant_format=QuantFormat.QDQ, per_channel=True,
                     activation_type=QuantType.QInt8, weight_type=QuantType.QInt8, calibrate_method=ort_method,
-                    calibration_cache_path=str(cache), nodes_to_exclude=list(exclude) or None,
+                    calibration_cache_path=str(cache),
                     extra_options={"ActivationSymmetric": True, "WeightSymmetric": True})
 
 

@@ -18,6 +18,7 @@ cap on points per pillar and none on pillars.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -48,9 +49,15 @@ def check_cloud(points: np.ndarray, point_dims: int, name: str = "points") -> np
 
 
 def in_range_mask(points: np.ndarray, grid: BevGrid) -> np.ndarray:
-    """Bool (N,): finite in every column and inside the grid's x, y and z ranges (upper bounds open)."""
+    """Bool (N,): finite in every column and inside the grid's x, y and z ranges (upper bounds open).
+
+    With finite ranges a NaN or an infinity in x, y or z already fails the range test, so only the other
+    columns are tested for finiteness (the same mask, one pass fewer over the cloud).
+    """
     x, y, z = points[:, 0], points[:, 1], points[:, 2]
-    keep = np.isfinite(points).all(axis=1)
+    bounds = (*grid.x_range, *grid.y_range, *grid.z_range)
+    first = 3 if all(math.isfinite(b) for b in bounds) else 0
+    keep = np.isfinite(points[:, first:]).all(axis=1)
     with np.errstate(invalid="ignore"):
         keep &= (x >= grid.x_range[0]) & (x < grid.x_range[1])
         keep &= (y >= grid.y_range[0]) & (y < grid.y_range[1])
@@ -145,7 +152,12 @@ def prepare_points(
     `point_dims` are dropped.
     """
     cloud = check_cloud(points, point_dims)
-    return match_point_count(filter_points(cloud, grid), n_points, training, rng, mode)
+    index = np.flatnonzero(in_range_mask(cloud, grid))
+    if not training and mode == "random" and len(index) > n_points > 0:
+        # match_point_count's evaluation stride, taken through the kept indices (no filtered copy first)
+        chosen = index[(np.arange(n_points, dtype=np.int64) * len(index)) // n_points]
+        return np.ascontiguousarray(cloud[chosen], dtype=np.float32), np.ones(n_points, dtype=bool)
+    return match_point_count(cloud[index], n_points, training, rng, mode)
 
 
 def collate(samples: Sequence[tuple[np.ndarray, np.ndarray]]) -> tuple[torch.Tensor, torch.Tensor]:

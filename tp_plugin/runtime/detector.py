@@ -44,36 +44,6 @@ def move_points_2d(points: np.ndarray, transform6: np.ndarray) -> np.ndarray:
     return out
 
 
-def prepare_eval_points(cloud: np.ndarray, grid: BevGrid, n_points: int,
-                        point_dims: int) -> tuple[np.ndarray, np.ndarray]:
-    """`prepare_points(cloud, grid, n_points, point_dims, training=False)`, the same arrays, faster.
-
-    For a grid with finite ranges: a NaN or an infinity in x, y or z already fails the range test, so only
-    the other columns need the finiteness test; the even-stride subsample (or the zero padding) indexes
-    the cloud through the kept indices instead of copying the filtered cloud first.
-    """
-    from tp_plugin.models.pillars import check_cloud
-
-    pts = check_cloud(cloud, point_dims)
-    x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
-    with np.errstate(invalid="ignore"):
-        keep = (x >= grid.x_range[0]) & (x < grid.x_range[1])
-        keep &= (y >= grid.y_range[0]) & (y < grid.y_range[1])
-        keep &= (z >= grid.z_range[0]) & (z < grid.z_range[1])
-    for col in range(3, pts.shape[1]):
-        keep &= np.isfinite(pts[:, col])
-    index = np.flatnonzero(keep)
-    n = len(index)
-    if n > n_points:  # match_point_count's evaluation stride over the filtered cloud
-        chosen = index[(np.arange(n_points, dtype=np.int64) * n) // n_points]
-        return np.ascontiguousarray(pts[chosen], dtype=np.float32), np.ones(n_points, dtype=bool)
-    out = np.zeros((n_points, pts.shape[1]), dtype=np.float32)
-    out[:n] = pts[index]
-    mask = np.zeros(n_points, dtype=bool)
-    mask[:n] = True
-    return out, mask
-
-
 @dataclass
 class StepInfo:
     """What happened in the last step: reset or carried state, point counts, per-stage latency (ms)."""
@@ -164,10 +134,7 @@ class StreamingDetector:
 
         past = list(self._past)[: self.input_scans - 1] if self.input_scans > 1 else []
         cloud = frame_points(Frame(key=scan, past=past), self.input_scans, self.time_lag)
-        if not all(np.isfinite(v) for v in (*self.grid.x_range, *self.grid.y_range, *self.grid.z_range)):
-            points, mask = prepare_points(cloud, self.grid, self.n_points, self.point_dims, training=False)
-        else:
-            points, mask = prepare_eval_points(cloud, self.grid, self.n_points, self.point_dims)
+        points, mask = prepare_points(cloud, self.grid, self.n_points, self.point_dims, training=False)
         return points[None], mask[None]
 
     def _ego_map(self, relative: np.ndarray) -> np.ndarray:

@@ -216,18 +216,13 @@ def test_calibration_spec_refuses_bad_values():
 
 def test_calibration_from_a_recorded_drive_folder(exported, tmp_path):
     """--calib FOLDER: the drive's scans in order (a folder written by the drive writer)."""
-    from tp_plugin.data.drive_writer import write_drive  # noqa: F401  (the writer the CLI uses)
+    from tp_plugin.data.drive_writer import DriveFrame, write_drive
+    from tp_plugin.data.types import Boxes
 
     model, _ = exported("pointpillars")
     scans = next(calibration_streams(CalibrationSpec(**SPEC), model.grid))
     folder = tmp_path / "drive"
-    folder.mkdir()
-    lines = []
-    for k, scan in enumerate(scans):
-        np.save(folder / f"s{k}.npy", scan.points.astype(np.float32))
-        lines.append(json.dumps({"file": f"s{k}.npy", "timestamp": float(scan.timestamp),
-                                 "pose": np.asarray(scan.pose).tolist()}))
-    (folder / "poses.jsonl").write_text("\n".join(lines) + "\n")
+    write_drive(folder, [DriveFrame("f0", list(scans), Boxes.empty())], {"source": "test"})
     got = list(calibration_streams(CalibrationSpec(source=str(folder), frames=3), model.grid))
     assert len(got) == 1 and len(got[0]) == 3
     assert np.allclose(got[0][1].points[:, :3], scans[1].points[:, :3], atol=1e-5)

@@ -27,8 +27,6 @@ def _finding(index: GraphIndex, i: int | None, rule: str, severity: Severity, me
 
 def structure_findings(index: GraphIndex, target: Target) -> list[Finding]:
     """MOD003 cycles, MOD004 undefined inputs, MOD006 opset range, MOD010 empty graph."""
-    import onnx
-
     out: list[Finding] = []
     if not index.nodes:
         out.append(_finding(index, None, "MOD010", "error", "the graph has no nodes",
@@ -43,21 +41,71 @@ def structure_findings(index: GraphIndex, target: Target) -> list[Finding]:
         out.append(_finding(index, i, "MOD004", "error", f"input '{tensor}' is not produced by any node, "
                             "initializer or graph input", hint="a dangling input: fix the exporter or the edit"))
     opset = index.opset
-    newest = onnx.defs.onnx_opset_version()
     sources = target.opset_sources
     if opset == 0:
         out.append(_finding(index, None, "MOD006", "error", "the model imports no default-domain (ai.onnx) opset",
                             limit=f"opset in [{target.opset_min}, {target.opset_max}]", actual="none",
                             sources=sources))
     elif not target.opset_min <= opset <= target.opset_max:
-        future = f"; it is newer than any ONNX release known here ({newest})" if opset > newest else ""
-        out.append(_finding(index, None, "MOD006", "error",
-                            f"opset {opset} is outside [{target.opset_min}, {target.opset_max}] that "
-                            f"TensorRT {target.trt_versions} parses{future}",
-                            hint=f"export with opset_version={min(max(opset, target.opset_min), target.opset_max)}",
-                            limit=f"opset in [{target.opset_min}, {target.opset_max}]", actual=str(opset),
-                            sources=sources))
+        out.append(_opset_finding(index, target, opset))
     return out
+
+
+def changed_after(index: GraphIndex, opset: int, ceiling: int) -> list[str]:
+    """Default-domain op types of the graph whose definition at `opset` is newer than `ceiling`'s.
+
+    An op is unchanged when its schema at `opset` is the one it already had at `ceiling` (the same
+    `since_version`): a parser written for `ceiling` imports such a node by the same rules. Ops with no
+    schema at `ceiling` (added later) count as changed; unknown op types are MOD005/OPS002's business.
+    """
+    import onnx
+
+    changed: set[str] = set()
+    for node in index.nodes:
+        if node.domain not in ("", "ai.onnx"):
+            continue
+        try:
+            now = onnx.defs.get_schema(node.op_type, opset).since_version
+        except onnx.defs.SchemaError:
+            continue
+        try:
+            then = onnx.defs.get_schema(node.op_type, ceiling).since_version
+        except onnx.defs.SchemaError:
+            then = -1
+        if now != then:
+            changed.add(node.op_type)
+    return sorted(changed)
+
+
+def _opset_finding(index: GraphIndex, target: Target, opset: int) -> Finding:
+    """MOD006 for an opset outside the target's range.
+
+    Below the range, and on a DLA target anywhere outside it: an error. Above the range on a GPU target:
+    TensorRT's parser checks only the lower bound and imports each node by the op type, with the rules
+    of the newest opset it knows. So it is a warning when no op of the graph changed its definition
+    after the target's ceiling, and an error that names the ops that did (their newer attributes, types
+    or semantics are not what the parser implements). An opset newer than onnx itself knows cannot be
+    compared and stays an error.
+    """
+    import onnx
+
+    newest = onnx.defs.onnx_opset_version()
+    lo, hi = target.opset_min, target.opset_max
+    text = f"opset {opset} is outside [{lo}, {hi}] that TensorRT {target.trt_versions} parses"
+    kw = dict(limit=f"opset in [{lo}, {hi}]", actual=str(opset), sources=target.opset_sources,
+              hint=f"export with opset_version={min(max(opset, lo), hi)}")
+    severity: Severity = "error"
+    if opset > newest:
+        text += f"; it is newer than any ONNX release known here ({newest})"
+    elif opset > hi and not target.is_dla:
+        changed = changed_after(index, opset, hi)
+        if changed:
+            names = ", ".join(changed[:8]) + (" ..." if len(changed) > 8 else "")
+            text += f"; defined differently after opset {hi}: {names}"
+        else:
+            severity = "warning"
+            text += f"; every op here has the definition it had at opset {hi}, which the parser imports"
+    return _finding(index, None, "MOD006", severity, text, **kw)  # type: ignore[arg-type]
 
 
 def boundary_shape_findings(index: GraphIndex, target: Target) -> list[Finding]:

@@ -54,13 +54,24 @@ def _setup(venv: Path, *assignments: str) -> list[str]:
 
 
 @pytest.mark.skipif(shutil.which("make") is None, reason="needs make")
-def test_make_setup_follows_the_torch_value(fake_venv: Path) -> None:
-    assert _setup(fake_venv) == ["-m pip install -q torch==2.13.0", "-m pip install -q -e .[dev]"]
+def test_make_setup_follows_the_torch_value_and_the_lock(fake_venv: Path) -> None:
+    lock = " -c requirements/constraints.txt"
+    assert _setup(fake_venv) == [f"-m pip install -q torch==2.13.0{lock}", f"-m pip install -q setuptools{lock}",
+                                 f"-m pip install -q --no-build-isolation -e .[dev]{lock}"]
+    ran = (fake_venv / "log").read_text()
+    assert "requirements/lock.py python requirements/constraints.txt" in ran  # the lock's Python, before
+    assert ran.rstrip().endswith("requirements/lock.py check requirements/constraints.txt")  # installed == lock
     assert _setup(fake_venv) == []  # up to date
+    # a torch other than the locked one resolves without the lock (its dependencies are locked for 2.13.0)
     assert _setup(fake_venv, "TORCH=torch==2.14.1") == ["-m pip install -q torch==2.14.1",
                                                         "-m pip install -q -e .[dev]"]
     assert _setup(fake_venv, "TORCH=torch==2.14.1") == []
     cpu = "https://download.pytorch.org/whl/cpu"
     assert _setup(fake_venv, "TORCH=torch==2.14.1", f"TORCH_INDEX={cpu}")[0] == \
-        f"-m pip install -q torch==2.14.1 --index-url {cpu}"
+        f"-m pip install -q torch==2.14.1 --index-url {cpu} --no-deps"
     assert _setup(fake_venv, "TORCH=torch==2.14.1", f"TORCH_INDEX={cpu}") == []
+    # the CPU build of the locked torch from its index, the rest from the lock
+    assert _setup(fake_venv, f"TORCH_INDEX={cpu}") == [f"-m pip install -q torch==2.13.0 --index-url {cpu} --no-deps",
+                                                       f"-m pip install -q setuptools{lock}",
+                                                       f"-m pip install -q --no-build-isolation -e .[dev]{lock}"]
+    assert _setup(fake_venv, "LOCK=") == ["-m pip install -q torch==2.13.0", "-m pip install -q -e .[dev]"]

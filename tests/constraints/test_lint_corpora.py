@@ -56,36 +56,75 @@ def test_every_node_test_op_type_gets_a_consistent_verdict(node_cases, node_repo
     assert all(len(v) == len(TARGETS) for v in verdicts.values())
 
 
-# (case, target) -> (verdict, error rules): worked out by hand from the tables' sources and the case's graph
+# (case, target) -> (opset, verdict, error rules): worked out by hand from the tables' sources and the case's
+# graph *at that opset*. onnx regenerates its node cases at newer opsets with its releases; `at_opset` lints each
+# case at the opset its expectation was worked out for, and refuses when an op of the case changed its definition
+# in between, so a new onnx can never silently change what an expectation checks.
 EXPECTED_CASES = {
-    ("test_lrn", "orin-dla-trt10"): ("pass", set()),  # 4-D input, size 3, opset 13
-    ("test_maxpool_2d_default", "orin-dla-trt10"): ("fail", {"MOD006"}),  # opset 22 > 20
-    ("test_maxpool_2d_default", "gpu-trt10"): ("pass", set()),
-    ("test_maxpool_with_argmax_2d_precomputed_pads", "gpu-trt10"): ("fail", {"LIM115"}),  # Indices output
-    ("test_averagepool_1d_default", "gpu-trt10"): ("fail", {"LIM101"}),  # 2-D or 3-D pooling only
-    ("test_scatternd_max", "gpu-trt10"): ("fail", {"LIM114"}),  # ScatterND reduction unsupported
-    ("test_scatternd_max", "orin-dla-trt10"): ("fail", {"LIM114", "POL003"}),
-    ("test_gru_defaults", "gpu-trt10"): ("pass", set()),
-    ("test_gru_defaults", "orin-dla-trt10"): ("fail", {"MOD006", "POL002"}),
-    ("test_attention_3d", "gpu-trt10"): ("pass", set()),
-    ("test_attention_3d", "orin-dla-trt10"): ("fail", {"MOD006", "OPS002", "POL001"}),
-    ("test_matmul_2d", "orin-dla-trt10"): ("fail", {"LIM111"}),  # activation x activation
-    ("test_expand_dim_changed", "orin-dla-trt10"): ("fail", {"OPS001"}),
-    ("test_tile", "orin-dla-trt10"): ("fail", {"OPS001"}),
-    ("test_where_example", "orin-dla-trt10"): ("fail", {"OPS001"}),
-    ("test_layer_normalization_4d_axis0", "orin-dla-trt10"): ("fail", {"OPS001"}),
-    ("test_relu", "orin-dla-trt10"): ("fail", {"LIM108"}),  # 3-D input
-    ("test_pow", "orin-dla-trt8.6"): ("fail", {"OPS001"}),  # Pow not DLA on TRT 8.x
-    ("test_unique_not_sorted_without_axis", "gpu-trt10"): ("fail", {"MOD006", "OPS002"}),
-    ("test_concat_2d_axis_0", "gpu-trt10"): ("pass", set()),
+    ("test_lrn", "orin-dla-trt10"): (13, "pass", set()),  # 4-D input, size 3
+    ("test_maxpool_2d_default", "orin-dla-trt10"): (22, "fail", {"MOD006"}),  # opset 22 > 20
+    ("test_maxpool_2d_default", "gpu-trt10"): (22, "pass", set()),
+    ("test_maxpool_with_argmax_2d_precomputed_pads", "gpu-trt10"): (22, "fail", {"LIM115"}),  # Indices output
+    ("test_averagepool_1d_default", "gpu-trt10"): (22, "fail", {"LIM101"}),  # 2-D or 3-D pooling only
+    # ScatterND-29 (onnx 1.24) is defined differently from the ScatterND-18 the parser knows: MOD006 is an error
+    ("test_scatternd_max", "gpu-trt10"): (29, "fail", {"LIM114", "MOD006"}),  # reduction unsupported
+    ("test_scatternd_max", "orin-dla-trt10"): (29, "fail", {"LIM114", "POL003", "MOD006"}),
+    ("test_gru_defaults", "gpu-trt10"): (22, "pass", set()),
+    ("test_gru_defaults", "orin-dla-trt10"): (22, "fail", {"MOD006", "POL002"}),
+    ("test_attention_3d", "gpu-trt10"): (23, "pass", set()),
+    ("test_attention_3d", "orin-dla-trt10"): (23, "fail", {"MOD006", "OPS002", "POL001"}),
+    ("test_matmul_2d", "orin-dla-trt10"): (13, "fail", {"LIM111"}),  # activation x activation
+    ("test_expand_dim_changed", "orin-dla-trt10"): (13, "fail", {"OPS001"}),
+    ("test_tile", "orin-dla-trt10"): (13, "fail", {"OPS001"}),
+    ("test_where_example", "orin-dla-trt10"): (16, "fail", {"OPS001"}),
+    ("test_layer_normalization_4d_axis0", "orin-dla-trt10"): (17, "fail", {"OPS001"}),
+    ("test_relu", "orin-dla-trt10"): (14, "fail", {"LIM108"}),  # 3-D input
+    ("test_pow", "orin-dla-trt8.6"): (15, "fail", {"OPS001"}),  # Pow not DLA on TRT 8.x
+    ("test_unique_not_sorted_without_axis", "gpu-trt10"): (28, "fail", {"MOD006", "OPS002"}),  # Unique-28 > 24
+    ("test_concat_2d_axis_0", "gpu-trt10"): (13, "pass", set()),
 }
 
 
-def test_checked_table_of_node_case_verdicts(node_reports):
-    for (case, target), (verdict, errors) in EXPECTED_CASES.items():
-        report = node_reports[target][case]
-        assert report.verdict == verdict, (case, target, report_to_text(report))
-        assert {f.rule for f in report.errors} == errors, (case, target, report_to_text(report))
+def at_opset(case, opset: int) -> onnx.ModelProto:
+    """`case`'s model with its default-domain opset set to `opset`, when that changes no node's definition."""
+    model = onnx.ModelProto()
+    model.CopyFrom(case.model)
+    entry = next(o for o in model.opset_import if o.domain in ("", "ai.onnx"))
+    for node in model.graph.node:
+        now = onnx.defs.get_schema(node.op_type, entry.version, node.domain).since_version
+        then = onnx.defs.get_schema(node.op_type, opset, node.domain).since_version
+        assert now == then, (f"onnx {onnx.__version__} ships {case.name} at opset {entry.version}, where "
+                             f"{node.op_type} is defined as of opset {now}; its expectation was worked out at "
+                             f"opset {opset} ({node.op_type}-{then}): work it out again for the new definition")
+    entry.version = opset
+    return model
+
+
+def test_checked_table_of_node_case_verdicts(node_cases):
+    cases = {c.name: c for c in node_cases}
+    for (name, target), (opset, verdict, errors) in EXPECTED_CASES.items():
+        report = lint(at_opset(cases[name], opset), target=target)
+        assert report.summary.opset == opset
+        assert report.verdict == verdict, (name, target, report_to_text(report))
+        assert {f.rule for f in report.errors} == errors, (name, target, report_to_text(report))
+
+
+def test_at_opset_restamps_unchanged_ops_and_refuses_changed_ones(builder):
+    """Relu has been Relu-14 since opset 14; ScatterND changed at opset 29 (onnx 1.24)."""
+    from types import SimpleNamespace
+
+    b = builder(opset=29)
+    x = b.input("x", [1, 4, 8, 8])
+    b.node("Relu", [x], "y", name="relu")
+    relu = SimpleNamespace(name="relu_case", model=b.output("y").build())
+    assert at_opset(relu, 14).opset_import[0].version == 14 and relu.model.opset_import[0].version == 29
+    b = builder(opset=29)
+    data = b.input("data", [4, 4])
+    b.node("ScatterND", [data, b.init("idx", [[0], [2]], dtype="int64"), b.input("upd", [2, 4])], "out",
+           name="scatter", reduction="max")
+    scatter = SimpleNamespace(name="scatter_case", model=b.output("out").build())
+    with pytest.raises(AssertionError, match="ScatterND-18"):
+        at_opset(scatter, 18)
 
 
 # light CNN -> error (rule, op_type) set on orin-dla-trt10 without fallback

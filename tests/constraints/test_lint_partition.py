@@ -63,7 +63,7 @@ def _random_graph(data) -> tuple[GraphIndex, list[str]]:
         placement.append(data.draw(st.sampled_from(["dla", "dla", "gpu", "passthrough"])))
     graph = helper.make_graph(nodes, "g", [helper.make_tensor_value_info("x", 1, [1, 4, 8, 8])],
                               [helper.make_tensor_value_info(f"t{count - 1}", 1, [1, 4, 8, 8])])
-    return GraphIndex.build(helper.make_model(graph)), placement
+    return GraphIndex.build(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])), placement
 
 
 @given(data=st.data())

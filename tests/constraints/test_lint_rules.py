@@ -154,6 +154,41 @@ def test_fused_attention_op_at_opset_23(builder):
     assert lint(model, target="gpu-trt10").verdict == "pass"
 
 
+def _mod006(report):
+    return [(f.severity, f.message) for f in report.findings if f.rule == "MOD006"]
+
+
+def test_an_opset_above_the_range_warns_on_gpu_when_no_op_changed_and_is_an_error_on_dla(builder):
+    """Opset 29 (onnx 1.24) against gpu-trt10's [9, 24]: Conv and Relu are defined as at opset 24."""
+    b = builder(opset=29)
+    b.node("Conv", [b.input("x", [1, 4, 8, 8]), b.weight("w", (4, 4, 3, 3))], "c", name="conv", pads=[1, 1, 1, 1])
+    b.node("Relu", ["c"], "y", name="relu")
+    model = b.output("y").build()
+    gpu = lint(model, target="gpu-trt10")
+    [(severity, message)] = _mod006(gpu)
+    assert severity == "warning" and gpu.verdict == "pass"
+    assert "opset 29 is outside [9, 24]" in message and "definition it had at opset 24" in message
+    for target in ("orin-dla-trt10", "orin-dla-trt8.6"):
+        [(severity, message)] = _mod006(lint(model, target=target))
+        assert severity == "error" and "opset 29 is outside" in message, target
+    # below the range it is an error everywhere, and within it there is no MOD006
+    b8 = builder(opset=8)
+    b8.node("Relu", [b8.input("x", [1, 4, 8, 8])], "y", name="relu")
+    assert [s for s, _ in _mod006(lint(b8.output("y").build(), target="gpu-trt10"))] == ["error"]
+    b3 = builder(opset=24)
+    b3.node("Relu", [b3.input("x", [1, 4, 8, 8])], "y", name="relu")
+    assert _mod006(lint(b3.output("y").build(), target="gpu-trt10")) == []
+
+
+def test_an_opset_above_the_range_names_the_ops_defined_differently_since(builder):
+    """Reshape changed at opset 25 and Gemm at 29: the TensorRT 10.15 parser implements the opset-24 ones."""
+    b = builder(opset=29)
+    r = b.node("Reshape", [b.input("x", [2, 3, 4]), b.init("shape", [6, 4], dtype="int64")], "r", name="flat")
+    b.node("Gemm", [r, b.weight("w", (4, 5))], "y", name="fc")
+    [(severity, message)] = _mod006(lint(b.output("y").build(), target="gpu-trt10"))
+    assert severity == "error" and message.endswith("defined differently after opset 24: Gemm, Reshape")
+
+
 def test_concat_softmax_resize_slice_clip_limits(builder):
     b = builder()
     x = b.input("x", [1, 4, 8, 8])

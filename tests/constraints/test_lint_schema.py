@@ -162,12 +162,16 @@ def test_node_facts_define_exactly_what_the_schema_lets_a_table_check(builder):
 
 
 def test_the_op_list_covers_every_onnx_op_and_dtypes_match_the_device_rules():
+    """The canary of a new onnx release. `make test` runs it on the locked onnx, where it holds; `make
+    test-latest` runs it on the newest release, which is where a release that adds ops is noticed."""
     from constraints.node_rules import DTYPE_NAMES
     from constraints.schema import ONNX_OP_TYPES
     from constraints.targets import DTYPES
 
     names = {s.name for s in onnx.defs.get_all_schemas_with_history() if s.domain in ("", "ai.onnx")}
-    assert names - ONNX_OP_TYPES == set(), "an ONNX release added ops: add them to constraints/schema.py"
+    added = sorted(names - ONNX_OP_TYPES)
+    assert added == [], (f"onnx {onnx.__version__} added ops {', '.join(added)}: list them in constraints/schema.py, "
+                         "classify them in the tables, then refresh the lock (make lock)")
     assert set(DTYPE_NAMES.values()) == set(DTYPES)
 
 

@@ -27,6 +27,7 @@ from tp_plugin.export.quantize import (
 )
 
 SPEC = dict(frames=4, sequence_length=4, data_preset="fast")
+OPSET = [helper.make_opsetid("", 18)]  # the hand-built graphs are at the opset of our exports, not onnx's newest
 
 
 def _scales(model: onnx.ModelProto) -> dict[str, float]:
@@ -152,7 +153,7 @@ def test_unquantize_boundary_rewires_input_and_output():
              helper.make_node("QuantizeLinear", ["r", "s", "z"], ["rq"]),
              helper.make_node("DequantizeLinear", ["rq", "s", "z"], ["y"])]
     vi = [helper.make_tensor_value_info(n, TensorProto.FLOAT, [1, 4]) for n in ("x", "y")]
-    model = helper.make_model(helper.make_graph(nodes, "g", [vi[0]], [vi[1]], [s, z]))
+    model = helper.make_model(helper.make_graph(nodes, "g", [vi[0]], [vi[1]], [s, z]), opset_imports=OPSET)
     assert unquantize_boundary(model, ("x", "y")) == 2
     assert [(n.op_type, list(n.input), list(n.output)) for n in model.graph.node] == [("Relu", ["x"], ["y"])]
     onnx.checker.check_model(model)
@@ -167,7 +168,7 @@ def test_alignment_groups_follow_concat_elementwise_and_pass_through_ops():
     inits = [numpy_helper.from_array(np.array([0], np.int64), n) for n in ("st", "en")]
     inits.append(numpy_helper.from_array(np.ones((1, 2, 1, 1), np.float32), "w"))
     vi = [helper.make_tensor_value_info(n, TensorProto.FLOAT, None) for n in ("a", "b", "e", "h")]
-    model = helper.make_model(helper.make_graph(nodes, "g", vi[:3], vi[3:], inits))
+    model = helper.make_model(helper.make_graph(nodes, "g", vi[:3], vi[3:], inits), opset_imports=OPSET)
     assert sorted(map(sorted, alignment_groups(model))) == [["a", "b", "c", "d", "e"]]
 
 
@@ -270,7 +271,7 @@ def test_unquantize_boundary_keeps_the_pair_for_readers_inside_the_graph():
              helper.make_node("DequantizeLinear", ["tq", "s", "z"], ["y"]),
              helper.make_node("Relu", ["y"], ["w"])]
     vi = [helper.make_tensor_value_info(n, TensorProto.FLOAT, [1, 4]) for n in ("x", "y", "w")]
-    model = helper.make_model(helper.make_graph(nodes, "g", [vi[0]], vi[1:], [s, z]))
+    model = helper.make_model(helper.make_graph(nodes, "g", [vi[0]], vi[1:], [s, z]), opset_imports=OPSET)
     assert unquantize_boundary(model, ("y",)) == 1
     got = [(n.op_type, list(n.input), list(n.output)) for n in model.graph.node]
     assert got == [("Relu", ["x"], ["y"]), ("QuantizeLinear", ["y", "s", "z"], ["tq"]),
@@ -308,6 +309,6 @@ def test_module_tensors_reads_the_exporters_name_scopes():
              node("Relu", ["a"], ["b"], ["", "dense", "dense.motion", "dense.motion.stages.x.0"]),
              node("Relu", ["b"], ["c"], ["", "dense", "dense.motion_extra"])]
     vi = [helper.make_tensor_value_info(n, TensorProto.FLOAT, [1]) for n in ("x", "c")]
-    model = helper.make_model(helper.make_graph(nodes, "g", vi[:1], vi[1:]))
+    model = helper.make_model(helper.make_graph(nodes, "g", vi[:1], vi[1:]), opset_imports=OPSET)
     assert module_tensors(model, ("motion",)) == {"a", "b"}
     assert module_tensors(model, ("backbone", "motion_extra")) == {"x", "a", "b", "c"}

@@ -43,8 +43,18 @@ def _failing_with_colours(*args: object, **kwargs: object) -> None:
     raise RuntimeError(ANSI_MESSAGE)
 
 
+@pytest.fixture
+def python_sigint() -> Iterator[None]:
+    """Python's own Ctrl-C handler, as in a terminal. A process started in the background by a shell without job
+    control inherits SIGINT ignored, and Python then leaves it ignored: the test must not depend on its launcher."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
 @pytest.mark.parametrize("fake", [_interrupted_then_wrapped, _interrupted_then_swallowed])
-def test_ctrl_c_during_torch_export_is_exit_130_interrupted_and_leaves_nothing(fake, tmp_path, capsys, monkeypatch):
+def test_ctrl_c_during_torch_export_is_exit_130_interrupted_and_leaves_nothing(fake, tmp_path, capsys, monkeypatch,
+                                                                               python_sigint):
     monkeypatch.setattr(torch.onnx, "export", fake)
     out = tmp_path / "exports" / "pp"
     assert main(["export", "pointpillars", "--preset", "tiny", "--out", str(out)]) == 130

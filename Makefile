@@ -61,13 +61,15 @@ test: setup lint typecheck
 	$(PY) -m pytest
 
 # The step before refreshing the lock: a fresh $(LATEST) with the newest releases (no lock), what differs
-# from the lock, then ruff, mypy and the suite there. A release that breaks something fails here only.
+# from the lock, then ruff, mypy and the suite there. A release that breaks something fails here only;
+# torch stays the one TORCH names (`make test-latest TORCH=torch==2.14.1` tries another).
 test-latest:
 	rm -rf $(LATEST)
 	$(PYTHON) -m venv $(LATEST)
 	$(LATEST)/bin/python -m pip install -q --upgrade pip
 	$(LATEST)/bin/python -m pip install -q "$(TORCH)"$(if $(TORCH_INDEX), --index-url "$(TORCH_INDEX)" --no-deps)
-	$(LATEST)/bin/python -m pip install -q --upgrade --upgrade-strategy eager -e ".[dev]"
+	echo '$(TORCH)' > $(LATEST)/torch.txt
+	$(LATEST)/bin/python -m pip install -q --upgrade --upgrade-strategy eager -e ".[dev]" -c $(LATEST)/torch.txt
 	$(LATEST)/bin/python requirements/lock.py diff $(LOCK)
 	$(LATEST)/bin/ruff check .
 	$(LATEST)/bin/python -m mypy

@@ -1,4 +1,5 @@
-"""Benchmark of the synthetic world: one paper-like scan on one core, points per scan, frames, fast preset.
+"""Benchmark of the synthetic world: one paper-like scan on one core, points per scan, frames, fast preset,
+and every sensor preset on the same scenes (scan time, points per scan, ground-return rate vs range).
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_synthetic.py [--scenes 12] [--repeats 3]
         [--update docs/benchmarks.md]
@@ -25,7 +26,10 @@ from docs_section import replace_section  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from tp_plugin.data.synthetic import SyntheticDataset  # noqa: E402
+from tp_plugin.data.synthetic import LidarConfig, SpinningLidar, SyntheticDataset  # noqa: E402
+from tp_plugin.data.synthetic.ground import FLAT  # noqa: E402
+from tp_plugin.data.synthetic.lidar import GROUND  # noqa: E402
+from tp_plugin.data.synthetic.sensors import SENSOR_PRESETS  # noqa: E402
 from tp_plugin.registries import DATASETS  # noqa: E402
 
 HEADING = "## Synthetic world"
@@ -38,8 +42,9 @@ def _timed(fn):
 
 
 def measure(ds: SyntheticDataset, scenes: int, repeats: int) -> dict[str, np.ndarray]:
-    """Per scene: median keyframe-scan time over repeats, scene generation time, point count."""
-    scan_s, gen_s, points, envs = [], [], [], []
+    """Per scene: median keyframe-scan time over repeats, scene generation time, point count, the rays
+    and preset of the scene's sensor."""
+    scan_s, gen_s, points, rays, presets = [], [], [], [], []
     for i in range(scenes):
         t_gen, scene = _timed(lambda i=i: ds.scene(i))
         times = []
@@ -49,20 +54,61 @@ def measure(ds: SyntheticDataset, scenes: int, repeats: int) -> dict[str, np.nda
         scan_s.append(np.median(times))
         gen_s.append(t_gen)
         points.append(len(scan.points))
-        envs.append(scene.environment)
-    return {"scan": np.array(scan_s), "gen": np.array(gen_s), "points": np.array(points), "env": np.array(envs)}
+        rays.append(ds.sensor(scene.scene_id).num_rays)
+        presets.append(ds.sensor_config(scene.scene_id).preset)
+    return {"scan": np.array(scan_s), "gen": np.array(gen_s), "points": np.array(points), "rays": np.array(rays),
+            "presets": np.array(presets)}
+
+
+def _row(label: str, m: dict[str, np.ndarray], digits: int = 3) -> str:
+    drawn = ", ".join(f"{name} {int((m['presets'] == name).sum())}" for name in dict.fromkeys(m["presets"]))
+    return (f"| {label} | {int(np.median(m['rays']))} ({drawn}) | {np.median(m['scan']):.{digits}f} | "
+            f"{np.percentile(m['scan'], 90):.{digits}f} | {int(np.median(m['points']))} "
+            f"({m['points'].min()}-{m['points'].max()}) |")
+
+
+def measure_presets(ds: SyntheticDataset, scenes: int, repeats: int) -> list[str]:
+    """Table rows: each sensor preset cast on the keyframes of the same scenes (the scene's ground, or
+    for a physical preset on the v1 world's flat plane the asphalt `FLAT`)."""
+    rows = []
+    keyframes = []
+    for i in range(scenes):
+        scene = ds.scene(i)
+        keyframes.append((scene.ego_primitives(0.0), scene.ego_ground(0.0)))
+    for name, preset in SENSOR_PRESETS.items():
+        lidar = SpinningLidar(LidarConfig(preset=name))
+        times, points, near, far = [], [], [], []
+        for k, (prims, ground) in enumerate(keyframes):
+            if ground is None and preset.returns != "v1":
+                ground = FLAT
+            t = []
+            for r in range(repeats):
+                t0 = time.perf_counter()
+                ret = lidar.cast(prims, np.random.default_rng([k, r]), ground=ground)
+                t.append(time.perf_counter() - t0)
+            times.append(np.median(t))
+            points.append(len(ret.points))
+            g = ret.primitive == GROUND
+            dist = np.hypot(ret.points[g, 0], ret.points[g, 1])
+            near.append(((dist > 15) & (dist < 25)).sum())
+            far.append(((dist > 90) & (dist < 110)).sum())
+        rows.append(f"| `{name}` | {lidar.num_rays} ({len(lidar.elevation)} x {lidar.columns}) | "
+                    f"{preset.returns} | {np.median(times):.3f} | {int(np.median(points))} | "
+                    f"{int(np.median(near))} / {int(np.median(far))} |")
+    return rows
 
 
 def section(args: argparse.Namespace) -> str:
-    paper = SyntheticDataset(args.scenes, split="val")
-    fast = DATASETS.build({**DATASETS.preset_config("synthetic", "fast"), "split": "val",
-                           "num_frames": args.scenes})
+    def build(preset: str) -> SyntheticDataset:
+        return DATASETS.build({**DATASETS.preset_config("synthetic", preset), "split": "val",
+                               "num_frames": args.scenes})
+
+    paper, v1, fast = build("paper"), build("v1"), build("fast")
     p = measure(paper, args.scenes, args.repeats)
+    w = measure(v1, args.scenes, args.repeats)
     f = measure(fast, args.scenes, args.repeats)
     frame_s = [np.median([_timed(lambda i=i: paper[i])[0] for _ in range(max(1, args.repeats // 2))])
                for i in range(min(3, args.scenes))]
-    urban = p["env"] == "urban"
-    cfg = paper.settings.lidar
     lines = [
         HEADING,
         "",
@@ -72,23 +118,26 @@ def section(args: argparse.Namespace) -> str:
         f"{os.cpu_count()} CPUs shared with other jobs, Python {platform.python_version()}, "
         f"numpy {np.__version__}.",
         "",
-        "| setting | rays per scan | scan time (s) | p90 scan time (s) | points per scan (median, min-max) |",
+        "| world (dataset preset) | rays per scan (sensors drawn) | scan time (s) | p90 scan time (s) | "
+        "points per scan (median, min-max) |",
         "| --- | --- | --- | --- | --- |",
-        f"| paper-like default ({cfg.beams} beams x {cfg.columns} columns, {cfg.max_range:g} m) | "
-        f"{paper.lidar.num_rays} | {np.median(p['scan']):.3f} | {np.percentile(p['scan'], 90):.3f} | "
-        f"{int(np.median(p['points']))} ({p['points'].min()}-{p['points'].max()}) |",
-        f"| paper-like, urban scenes only | | {np.median(p['scan'][urban]):.3f} | "
-        f"{np.percentile(p['scan'][urban], 90):.3f} | {int(np.median(p['points'][urban]))} |"
-        if urban.any() else "| paper-like, urban scenes only | | - | - | - |",
-        f"| `fast` preset ({fast.settings.lidar.beams} beams x {fast.settings.lidar.columns} columns) | "
-        f"{fast.lidar.num_rays} | {np.median(f['scan']):.4f} | {np.percentile(f['scan'], 90):.4f} | "
-        f"{int(np.median(f['points']))} ({f['points'].min()}-{f['points'].max()}) |",
+        _row("`paper`: the default world, a sensor drawn per scene", p),
+        _row("`v1`: the v1 world (corridor scenes, v1 LiDAR)", w),
+        _row("`fast`: the cheap LiDAR for tests", f, digits=4),
         "",
         f"- Target: one paper-like scan in under 1 s on one core: median {np.median(p['scan']):.2f} s, "
         f"slowest scene {p['scan'].max():.2f} s.",
         f"- Scene generation (road, road users, clutter): median {np.median(p['gen']) * 1e3:.0f} ms.",
         f"- A whole paper-like frame (keyframe + 10 past scans, boxes, ignore flags): median "
         f"{np.median(frame_s):.2f} s.",
+        "",
+        "Every sensor preset (sensors.py) on the keyframes of the same scenes, at its datasheet azimuth "
+        "step and its default mounting height, one thread (scan time: median over scenes of the median "
+        f"of {args.repeats} casts):",
+        "",
+        "| preset | rays per scan | returns | scan time (s) | points per scan | ground points 15-25 m / 90-110 m |",
+        "| --- | --- | --- | --- | --- | --- |",
+        *measure_presets(paper, args.scenes, args.repeats),
         "",
     ]
     return "\n".join(lines)

@@ -19,7 +19,7 @@ def _json(capsys: pytest.CaptureFixture[str], argv: list[str]) -> Any:
 def test_list_all_headings_are_plain_words(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["list", "--all"]) == 0
     headings = [line for line in capsys.readouterr().out.splitlines() if not line.startswith(" ")]
-    assert headings == ["models:", "encoders:", "backbones:", "memory:", "motion:", "heads:", "datasets:"]
+    assert headings == ["models:", "encoders:", "backbones:", "memory:", "motion:", "heads:", "datasets:", "scenes:"]
 
 
 def test_list_json_has_one_shape_with_and_without_all(capsys: pytest.CaptureFixture[str]) -> None:

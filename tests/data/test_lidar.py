@@ -1,13 +1,22 @@
-"""The ray-cast LiDAR against oracles: point-in-solid marching, dense (unculled) casting, geometry."""
+"""The ray-cast LiDAR against oracles: point-in-solid marching, dense (unculled) casting, geometry, the v1
+render recorded before presets existed, datasheet range definitions and the real Ouster drive."""
 
 from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from tp_plugin.data.synthetic import LidarConfig, SpinningLidar
+from tp_plugin.data.synthetic.ground import Ground
 from tp_plugin.data.synthetic.lidar import GROUND
 from tp_plugin.data.synthetic.primitives import BOX, CYLINDER, ELLIPSOID, Primitives, intersect, make
+from tp_plugin.data.synthetic.sensors import SENSOR_PRESETS
+
+from .conftest import REAL_DRIVE
 
 SMALL = LidarConfig(beams=24, azimuth_resolution=1.5, vertical_fov=(-25.0, 15.0), focus_fraction=0.3)
 
@@ -150,3 +159,172 @@ def test_origin_inside_a_solid_sees_out(kind):
     shell = make(kind, (0.0, 0.0, 1.9), (3.0, 3.0, 3.0))
     ret = SpinningLidar(SMALL).cast(shell, np.random.default_rng(0), ideal=True)
     assert not (ret.primitive == 0).any()
+
+
+# -- v1 unchanged ---------------------------------------------------------------------------------------
+V1_REFERENCE = Path(__file__).with_name("v1_lidar_reference.json")
+
+
+def street_like(rng: np.random.Generator, n: int = 300) -> Primitives:
+    """A fixed mix of solids from 3 m to 150 m: walls, cars, poles, crowns, thin flat slabs (curbs)."""
+    parts = []
+    for _ in range(n):
+        kind = int(rng.integers(0, 3))
+        r, a = rng.uniform(3.0, 150.0), rng.uniform(-np.pi, np.pi)
+        half = rng.uniform(0.1, 4.0, size=3)
+        if kind == CYLINDER:
+            half[1] = half[0]
+        z = half[2] + rng.uniform(-0.2, 3.0)
+        if kind == BOX and rng.random() < 0.2:  # a curb: 0.1-0.15 m tall, on the ground
+            half[2] = rng.uniform(0.05, 0.075)
+            z = half[2]
+        parts.append(make(kind, (r * np.cos(a), r * np.sin(a), z), half, yaw=rng.uniform(-np.pi, np.pi),
+                          reflectivity=rng.uniform(0.05, 0.95)))
+    return Primitives.concat(parts)
+
+
+def _digest(a: np.ndarray) -> str:
+    return hashlib.sha256(np.ascontiguousarray(a, dtype=np.int64).tobytes()).hexdigest()
+
+
+@pytest.mark.parametrize("case", ["default", "default-ideal", "fast", "fast-ideal", "small", "small-ideal"])
+def test_v1_renders_as_before_presets_grounds_and_return_models(case):
+    # Recorded with the code before this change (see the file's "about"): the same rays, the same sources,
+    # the same points (sums to 1e-12 relative: the float32 points themselves are equal).
+    ref = json.loads(V1_REFERENCE.read_text())["cases"][case]
+    prims = street_like(np.random.default_rng(2024))
+    cfg = LidarConfig(**ref["overrides"])
+    assert cfg.preset == "v1" and cfg.returns == "v1"
+    ret = SpinningLidar(cfg).cast(prims, np.random.default_rng(7), ideal=ref["ideal"])
+    p = ret.points.astype(np.float64)
+    assert len(p) == ref["points"]
+    assert _digest(ret.ray) == ref["ray"] and _digest(ret.primitive) == ref["primitive"]
+    np.testing.assert_allclose(p.sum(0), ref["sum"], rtol=1e-12)
+    np.testing.assert_allclose((p * p).sum(0), ref["sum_sq"], rtol=1e-12)
+    np.testing.assert_array_equal(ret.beam, ret.ray // cfg.columns)
+
+
+# -- the physical return model --------------------------------------------------------------------------
+def on_surface(prims: Primitives, pid: np.ndarray, pts: np.ndarray, origin: np.ndarray,
+               eps: float = 2e-3) -> np.ndarray:
+    """True where a point is where its ray enters primitive pid: just before it outside, just after inside."""
+    d = pts - origin
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    ok = np.zeros(len(pts), bool)
+    for p in np.unique(pid):
+        k = np.flatnonzero(pid == p)
+        ok[k] = ~inside(prims, p, pts[k] - eps * d[k]) & inside(prims, p, pts[k] + eps * d[k])
+    return ok
+
+
+def test_every_point_lies_on_a_surface_under_physical_returns():
+    rng = np.random.default_rng(4)
+    prims = random_scene(rng, 40)
+    ground = Ground.with_patches([(10.0, 3.0, 6.0, 2.0, 0.4, 0.3), (-15.0, -8.0, 4.0, 4.0, 0.0, 0.45)],
+                                 hinge=(8.0, -6.0), direction=(0.8, -0.6), grade=-0.06)
+    lidar = SpinningLidar(LidarConfig(preset="vlp32c", azimuth_resolution=0.4))
+    ideal = lidar.cast(prims, np.random.default_rng(1), ideal=True, ground=ground)
+    p = ideal.points[:, :3].astype(np.float64)
+    g = ideal.primitive == GROUND
+    np.testing.assert_allclose(p[g, 2], ground.height(p[g, 0], p[g, 1]), atol=2e-4)
+    assert on_surface(prims, ideal.primitive[~g], p[~g], lidar.origin).all()
+    assert g.sum() > 1000 and (~g).sum() > 1000
+    # Ideal intensity on the ground: the sensor's byte for the patch's reflectivity times cos(incidence).
+    d = (p[g] - lidar.origin) / np.linalg.norm(p[g] - lidar.origin, axis=1, keepdims=True)
+    n = np.stack(ground.normal(p[g, 0], p[g, 1]), 1)
+    want = lidar.cfg.sensor.intensity_scale * ground.reflectivity_at(p[g, 0], p[g, 1]) * np.abs((n * d).sum(1))
+    np.testing.assert_allclose(ideal.points[g, 3], np.clip(np.round(want * 255) / 255, 1 / 255, 1), atol=1.01 / 255)
+    assert len(np.unique(ground.reflectivity_at(p[g, 0], p[g, 1]))) == 3  # both patches are seen
+    noisy = lidar.cast(prims, np.random.default_rng(1), ground=ground)
+    assert set(noisy.ray.tolist()) < set(ideal.ray.tolist())  # a subset: fading and dropout remove, never add
+    _, a, b = np.intersect1d(noisy.ray, ideal.ray, return_indices=True)
+    np.testing.assert_array_equal(noisy.primitive[a], ideal.primitive[b])
+    dr = np.linalg.norm(noisy.points[a, :3] - lidar.origin, axis=1) - np.linalg.norm(p[b] - lidar.origin, axis=1)
+    assert np.abs(dr).max() < 6 * lidar.cfg.range_noise + 1e-4
+    assert 0.7 < np.std(dr) / lidar.cfg.range_noise < 1.3
+
+
+@pytest.mark.parametrize("preset", ["v1", "os1-128"])
+def test_no_returns_from_the_sky(preset):
+    lidar = SpinningLidar(LidarConfig(preset=preset))
+    for ground in (None, Ground(hinge=(20.0, 0.0), grade=-0.08)):
+        ret = lidar.cast(Primitives.empty(), np.random.default_rng(0), ground=ground)
+        assert len(ret.points) > 1000
+        assert (lidar.elevation[ret.beam] < 0).all()  # nothing above the horizon has anything to hit
+        assert (ret.primitive == GROUND).all()
+    far = make(BOX, (lidar.range_limit + 50.0, 0.0, 10.0), (1.0, 40.0, 10.0), reflectivity=1.0)
+    ideal = lidar.cast(far, np.random.default_rng(0), ideal=True)
+    assert not (ideal.primitive == 0).any()  # beyond the range limit nothing returns, even a bright wall
+
+
+def test_physical_range_is_the_datasheet_definition():
+    # Datasheets state range as 90% detection of an 80% target head-on; the r^2 law then gives a 10% target
+    # the same odds at max_range / sqrt(8). Measured on walls facing the sensor, near the optical axis.
+    cfg = LidarConfig(preset="os1-128")
+    lidar = SpinningLidar(cfg)
+
+    def central(r):
+        az = np.arctan2(r.points[:, 1], r.points[:, 0])
+        return (r.primitive == 0) & (np.abs(az) < 0.04) & (np.abs(lidar.elevation[r.beam]) < 0.04)
+
+    fractions = []
+    for rho, dist in ((0.8, cfg.max_range), (0.1, cfg.max_range / np.sqrt(8.0)), (0.8, 1.8 * cfg.max_range)):
+        wall = make(BOX, (dist + 0.5, 0.0, lidar.origin[2]), (0.5, 0.08 * dist, 0.08 * dist), reflectivity=rho)
+        kept = total = 0
+        intensity = []
+        for seed in range(12):
+            ideal = lidar.cast(wall, np.random.default_rng(seed), ideal=True)
+            real = lidar.cast(wall, np.random.default_rng(seed))
+            total += int(central(ideal).sum())
+            kept += int(np.isin(real.ray[central(real)], ideal.ray[central(ideal)]).sum())
+            intensity.append(real.points[central(real), 3])
+        frac = kept / total
+        fractions.append(frac)
+        if dist <= cfg.max_range:
+            want = 0.9 * (1 - cfg.dropout)
+            assert abs(frac - want) < 4 * np.sqrt(want * (1 - want) / total) + 0.01, (rho, dist, frac, total)
+            # Intensity: the calibrated reflectivity byte of a head-on diffuse target, spread log-normally.
+            assert np.median(np.concatenate(intensity)) == pytest.approx(rho * cfg.sensor.intensity_scale,
+                                                                         abs=1.0 / 255 + 0.02 * rho)
+    assert fractions[2] < fractions[0] - 0.2  # 1.8 times as far: a third of the power, past the edge
+
+
+def _real_ground_rate(bins: list[tuple[float, float]]) -> np.ndarray:
+    """Per range bin, the share of the OS-1-128 drive's downward rays meeting the road that return from
+    it, counted as ground / (ground + no return) per beam (a column with no point is a lost return)."""
+    table = np.asarray(SENSOR_PRESETS["os1-128"].elevations)
+    h = 1.97 + 0.03618  # the road in the sensor frame, and the lidar origin above the sensor frame
+    g_sum, n_sum = np.zeros(len(bins)), np.zeros(len(bins))
+    for f in sorted(Path(REAL_DRIVE).glob("*.npy")):
+        p = np.load(f).astype(np.float64)
+        rxy = np.hypot(p[:, 0], p[:, 1]) - 0.015806
+        el = np.degrees(np.arctan2(p[:, 2] - 0.03618, rxy))
+        beam = np.abs(el[:, None] - table[None, :]).argmin(1)
+        r = np.hypot(rxy, p[:, 2] - 0.03618)
+        ground = np.abs(p[:, 2] + 1.97) < 0.2
+        for b in np.flatnonzero(table < -0.2):
+            rg = h / np.sin(np.radians(-table[b]))
+            m = beam == b
+            g = (m & ground & (np.abs(r - rg) < 0.25 * rg + 0.5)).sum()
+            k = [i for i, (lo, hi) in enumerate(bins) if lo <= rg < hi]
+            if k:
+                g_sum[k[0]] += g
+                n_sum[k[0]] += g + 1024 - m.sum()
+    return g_sum / n_sum
+
+
+def test_physical_ground_returns_match_the_real_ouster_drive():
+    bins = [(9.0, 15.0), (20.0, 25.0), (25.0, 30.0), (30.0, 40.0), (40.0, 50.0), (50.0, 70.0), (70.0, 130.0)]
+    real = _real_ground_rate(bins)
+    cfg = LidarConfig(preset="os1-128", sensor_height=1.97 + 0.03618)
+    lidar = SpinningLidar(cfg)
+    rg = cfg.sensor_height / np.sin(-lidar.elevation)
+    kept = np.zeros(len(lidar.elevation))
+    for seed in range(3):  # flat asphalt, nothing on it: every downward ray reaches the road
+        ret = lidar.cast(Primitives.empty(), np.random.default_rng(seed), ground=Ground())
+        kept += np.bincount(ret.beam, minlength=len(kept))
+    rate = kept / (3 * lidar.columns)
+    model = np.array([rate[(rg >= lo) & (rg < hi) & (lidar.elevation < 0)].mean() for lo, hi in bins])
+    np.testing.assert_allclose(model, real, atol=0.1)
+    near, far = rate[np.argmin(np.abs(rg - 20.0))], rate[np.argmin(np.abs(rg - 100.0))]
+    assert near > 0.7 and far < 0.02  # far ground goes dark, as on the real sensor

@@ -11,10 +11,23 @@ from hypothesis import strategies as st
 
 from tp_plugin.data import CLASS_NAMES, Frame, Sequence, relative_transform, transform_points
 from tp_plugin.data.synthetic import SyntheticDataset, generate_scene
+from tp_plugin.data.synthetic.config import V1_WORLD
 from tp_plugin.data.synthetic.primitives import BOX, CYLINDER
 from tp_plugin.registries import DATASETS
 
 from .conftest import fast_config
+
+
+def surface_below(scene, xy: np.ndarray) -> np.ndarray:
+    """Height of the ground plus any raised slab (a sidewalk) under world points, from the scene's parts."""
+    z = np.zeros(len(xy)) if scene.ground is None else scene.ground.height(xy[:, 0], xy[:, 1])
+    top = np.zeros(len(xy))
+    for x, y, yaw, hx, hy, h in scene.slabs:
+        c, s = np.cos(yaw), np.sin(yaw)
+        dx, dy = xy[:, 0] - x, xy[:, 1] - y
+        inside = (np.abs(c * dx + s * dy) <= hx) & (np.abs(-s * dx + c * dy) <= hy)
+        top = np.where(inside, np.maximum(top, h), top)
+    return z + top
 
 
 def frames_equal(a: Frame, b: Frame) -> bool:
@@ -45,7 +58,9 @@ def test_frame_layout(fast_ds):
     b = f.boxes
     assert len(b) > 0 and b.score is None
     assert np.all((b.center[:, 0] >= 0) & (b.center[:, 0] < 120) & (np.abs(b.center[:, 1]) <= 40))
-    np.testing.assert_allclose(b.center[:, 2], b.size[:, 2] / 2)  # standing on the ground
+    # Standing on what is under them: the ground, or a raised sidewalk (the keyframe's ego frame is the world).
+    bottom = surface_below(fast_ds.scene(0), b.center[:, :2])
+    np.testing.assert_allclose(b.center[:, 2] - b.size[:, 2] / 2, bottom, atol=1e-9)
     assert len(set(b.track_id.tolist())) == len(b)
     assert np.all(np.abs(b.yaw) <= np.pi)
     assert r.point_counts.shape == (len(b), 1 + s.num_past)
@@ -101,16 +116,17 @@ def test_sequence_ends_at_the_keyframe_whatever_its_length(fast_ds):
         fast_ds.sequence(5, 0)
 
 
-def test_ego_and_objects_move():
-    ds = SyntheticDataset(40)
+def test_ego_and_objects_move_in_the_v1_world():
+    ds = SyntheticDataset(40, **V1_WORLD)
     kinds, speeds, moving = set(), [], []
     for i in range(40):
         scene = ds.scene(i)
-        kinds.add(scene.road.kind)
-        speeds.append(float(scene.speed.speed(0.0)))
-        moving.append(np.abs(scene.agents.vs).max() if len(scene.agents) else 0.0)
+        road = scene.ego.path  # the corridor's road
+        kinds.add(road.kind)
+        speeds.append(float(scene.ego.speed.speed(0.0)))
+        moving.append(np.abs(scene.agents.v0).max() if len(scene.agents) else 0.0)
         yaw = [np.arctan2(scene.ego_pose(t)[1, 0], scene.ego_pose(t)[0, 0]) for t in (-1.0, 0.0)]
-        if scene.road.kind == "turning" and speeds[-1] > 2:
+        if road.kind == "turning" and speeds[-1] > 2:
             assert abs(yaw[1] - yaw[0]) > 0.02  # turning scenes turn
     assert kinds == {"straight", "curved", "turning"}
     assert min(speeds) < 1.0 and max(speeds) > 15.0 and np.std(speeds) > 3.0
@@ -130,7 +146,8 @@ def test_realistic_sizes_per_class():
 
 
 def test_density_falls_with_range_and_far_objects_go_unseen():
-    ds = DATASETS.build(fast_config(num_past=0, num_frames=16, x_range=[0, 250], y_range=[-60, 60]))
+    # The v1 corridor (no buildings between streets): a property of the LiDAR, not of occlusion.
+    ds = DATASETS.build(fast_config(num_past=0, num_frames=16, x_range=[0, 250], y_range=[-60, 60], **V1_WORLD))
     dist, key = [], []
     for i in range(16):
         r = ds.render(i)
@@ -168,18 +185,19 @@ def solid_distance(kind, center, half, yaw, pts):
 
 def test_static_points_align_under_the_relative_transform():
     ds = SyntheticDataset(30, num_past=1)
-    index = next(i for i in range(30) if ds.scene(i).speed.speed(0.0) > 8.0)  # a moving ego
+    index = next(i for i in range(30) if ds.scene(i).ego.speed.speed(0.0) > 8.0)  # a moving ego
     scene = ds.scene(index)
+    lidar = ds.sensor(scene.scene_id)
     rets, prims, poses = [], [], []
     for step in (0, 1):
         t = (step - 1) * ds.settings.scan_period
         p = scene.ego_primitives(t)
-        rets.append(ds.lidar.cast(p, np.random.default_rng(step)))
+        rets.append(lidar.cast(p, np.random.default_rng(step), ground=scene.ego_ground(t)))
         prims.append(p)
         poses.append(scene.ego_pose(t))
     assert np.linalg.norm(poses[1][:3, 3] - poses[0][:3, 3]) > 0.8
     rel = relative_transform(poses[1], poses[0])
-    sigma = ds.settings.lidar.range_noise
+    sigma = lidar.cfg.range_noise
     p1 = prims[1]
     static = np.flatnonzero((p1.instance < 0) & np.isin(p1.kind, [BOX, CYLINDER]))
     moved_d, raw_d, now_d, nn_ratio = [], [], [], []
@@ -217,6 +235,6 @@ def test_pickle_and_dataloader_workers_agree(fast_ds):
 
 
 def test_paper_like_scan_has_100k_to_200k_points():
-    ds = SyntheticDataset(4, num_past=0)
+    ds = SyntheticDataset(4, num_past=0, **V1_WORLD)  # the v1 world's 128-beam LiDAR
     counts = [len(ds[i].key.points) for i in (0, 2)]
     assert all(100_000 <= n <= 215_000 for n in counts), counts

@@ -224,3 +224,18 @@ def test_the_shipped_index():
         assert entry.evaluation["split"] == "test" and 0.0 <= entry.metrics["NDS"] <= 1.0, name
         net = entry.build()
         assert net.config == MODELS.preset_config(entry.model, entry.preset) and not net.training
+
+
+def test_the_v1_weights_name_the_world_they_were_trained_on():
+    """The v1 weights came from the first world; their recorded data configs must build it (the `v1` preset's
+    scenes, sensor and returns), not the default world that came after them."""
+    from tp_plugin.registries import DATASETS
+
+    v1 = DATASETS.preset_config("synthetic", "v1")
+    shipped_v1 = [e for e in list_weights() if e.name.endswith("-synth-v1")]
+    assert len(shipped_v1) == 3
+    for entry in shipped_v1:
+        for key in ("train_data", "val_data"):
+            built = DATASETS.build(entry.train_config[key]).config
+            assert {k: built[k] for k in ("scenes", "sensors", "lidar", "road_users")} == \
+                {k: v1[k] for k in ("scenes", "sensors", "lidar", "road_users")}, (entry.name, key)

@@ -17,7 +17,8 @@ from tp_plugin.train.augment import (
 )
 
 POSES = [pose_from_xy_yaw(0.0, 0.0, 0.0), pose_from_xy_yaw(-1.4, 0.2, -0.05), pose_from_xy_yaw(-2.9, 0.3, -0.12)]
-AUGS = [Augmentation(True, 0.3, 1.04), Augmentation(False, -0.1, 0.95), Augmentation(True, 0.0, 1.0)]
+AUGS = [Augmentation(True, 0.3, 1.04), Augmentation(False, -0.1, 0.95), Augmentation(True, 0.0, 1.0),
+        Augmentation(False, 2.9, 1.02, (2.5, -1.5)), Augmentation(True, -np.pi, 1.0, (-4.0, 0.5))]
 
 
 def inside(points: np.ndarray, boxes: Boxes) -> np.ndarray:
@@ -122,11 +123,20 @@ def test_disabled_returns_an_equal_copy() -> None:
     np.testing.assert_array_equal(out.boxes.yaw, frame.boxes.yaw)
 
 
+def test_a_shift_moves_boxes_and_points_by_it_after_the_turn() -> None:
+    boxes = Boxes([[10.0, 2.0, 1.0]], [[4.0, 2.0, 1.5]], [0.5], [0])
+    frame = Frame(Scan(np.array([[10.0, 2.0, 1.0, 0.3]]), 0.0, np.eye(4)), [], boxes)
+    out = apply_augmentation(frame, Augmentation(yaw=np.pi / 2, shift=(3.0, -1.0)))
+    np.testing.assert_allclose(out.boxes.center, [[-2.0 + 3.0, 10.0 - 1.0, 1.0]], atol=1e-12)
+    np.testing.assert_allclose(out.key.points[:, :3], out.boxes.center, atol=1e-5)
+
+
 def test_sampled_values_stay_in_range() -> None:
-    cfg = AugmentConfig(flip_y_prob=0.3, max_yaw=0.2, scale_range=0.05)
+    cfg = AugmentConfig(flip_y_prob=0.3, max_yaw=0.2, scale_range=0.05, translation=2.0)
     rng = np.random.default_rng(4)
     draws = [sample_augmentation(cfg, rng) for _ in range(400)]
     assert all(abs(d.yaw) <= 0.2 and 0.95 <= d.scale <= 1.05 for d in draws)
+    assert all(max(map(abs, d.shift)) <= 2.0 for d in draws) and np.std([d.shift[0] for d in draws]) > 0.8
     assert 0.2 < np.mean([d.flip_y for d in draws]) < 0.4
     assert not any(sample_augmentation(AugmentConfig(flip_y_prob=0.0), rng).flip_y for _ in range(20))
 

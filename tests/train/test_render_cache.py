@@ -34,10 +34,16 @@ def rendered(ds: SyntheticDataset):
 
 
 def crop(cache: RenderCache, scan: Scan) -> np.ndarray:
+    """The cache's crop, worked out independently: every point the annotated rectangle can hold at any
+    rotation about the ego (the rectangle's farthest corner) plus the margin."""
+    return scan.points[crop_mask(cache, scan)]
+
+
+def crop_mask(cache: RenderCache, scan: Scan) -> np.ndarray:
     s, m = cache.dataset.settings, cache.margin
-    x, y = scan.points[:, 0], scan.points[:, 1]
-    keep = ((x >= s.x_range[0] - m) & (x <= s.x_range[1] + m) & (y >= s.y_range[0] - m) & (y <= s.y_range[1] + m))
-    return scan.points[keep]
+    corners = np.array([[x, y] for x in s.x_range for y in s.y_range])
+    radius = np.linalg.norm(corners, axis=1).max() + m
+    return np.linalg.norm(scan.points[:, :2].astype(np.float64), axis=1) <= radius
 
 
 def assert_matches(cache: RenderCache, got: CachedFrame, rendered, num_scans: int) -> None:
@@ -48,6 +54,8 @@ def assert_matches(cache: RenderCache, got: CachedFrame, rendered, num_scans: in
     assert len(got_scans) == num_scans
     for g, w in zip(got_scans, want_scans, strict=True):
         np.testing.assert_array_equal(g.points, crop(cache, w))
+        assert w.beam is not None  # the synthetic world knows each point's laser; the cache keeps it
+        np.testing.assert_array_equal(g.beam, w.beam[crop_mask(cache, w)])
         assert g.timestamp == w.timestamp
         np.testing.assert_array_equal(g.pose, w.pose)
     counts = rendered.point_counts[:, :num_scans]
@@ -79,13 +87,24 @@ def test_fewer_scans_render_only_those(ds, rendered, tmp_path: Path) -> None:
     assert (cache.stats.renders, cache.stats.hits) == (4, 2)
 
 
-def test_crop_keeps_the_annotated_region_plus_margin(ds, rendered, tmp_path: Path) -> None:
+def test_crop_keeps_the_annotated_region_at_any_rotation_plus_margin(ds, rendered, tmp_path: Path) -> None:
     cache = RenderCache(ds, tmp_path, margin=0.0)
     got = cache.frame(1, 4)
     s = ds.settings
-    for scan in [got.frame.key, *got.frame.past]:
-        assert scan.points[:, 0].min() >= s.x_range[0] and scan.points[:, 0].max() <= s.x_range[1]
-        assert scan.points[:, 1].min() >= s.y_range[0] and scan.points[:, 1].max() <= s.y_range[1]
+    far = np.hypot(max(map(abs, s.x_range)), max(map(abs, s.y_range)))
+    for scan, full in zip([got.frame.key, *got.frame.past], [rendered.frame.key, *rendered.frame.past],
+                          strict=True):
+        r = np.hypot(scan.points[:, 0], scan.points[:, 1])
+        assert r.max() <= far + 1e-3
+        # every point of the rectangle turned by 30 degrees is kept: rotation augmentation loses nothing
+        c, sn = np.cos(np.pi / 6), np.sin(np.pi / 6)
+        x, y = full.points[:, 0], full.points[:, 1]
+        xr, yr = c * x - sn * y, sn * x + c * y
+        turned = (xr >= s.x_range[0]) & (xr <= s.x_range[1]) & (yr >= s.y_range[0]) & (yr <= s.y_range[1])
+        kept = {tuple(p) for p in scan.points[:, :3].tolist()}
+        assert all(tuple(p) in kept for p in full.points[turned, :3].tolist())
+        if scan.beam is not None:
+            assert len(scan.beam) == len(scan.points)
     assert len(got.frame.key.points) < len(rendered.frame.key.points)
     wide = RenderCache(ds, tmp_path, margin=1000.0).frame(1, 1)
     np.testing.assert_array_equal(wide.frame.key.points, rendered.frame.key.points)
@@ -127,7 +146,7 @@ def test_wrong_shapes_are_rerendered(ds, rendered, tmp_path: Path) -> None:
     cache = RenderCache(ds, tmp_path)
     cache.frame(1, 1)
     np.savez(cache.scan_path(1, 0), points=np.zeros((3, 2), np.float32), timestamp=0.0, pose=np.eye(4),
-             counts=np.zeros(1, np.int64))
+             counts=np.zeros(1, np.int64), beam=np.zeros(0, np.int16))
     with pytest.warns(RuntimeWarning, match="wrong shape"):
         assert_matches(cache, cache.frame(1, 1), rendered, 1)
 

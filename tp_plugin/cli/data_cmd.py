@@ -45,10 +45,11 @@ def register_synthetic_drive(actions: Any) -> None:
     p.add_argument("--scans-per-frame", type=int, default=3, metavar="S",
                    help="scans written per scene: the keyframe and S-1 past scans (default 3; 1 .. 1+num_past)")
     p.add_argument("--seed", type=int, default=0, help="world seed (default 0)")
-    p.add_argument("--data-preset", choices=["paper", "fast"], default="paper",
-                   help="the synthetic dataset preset: 128-beam 'paper' LiDAR (default; the lite-120m training data) "
-                        "or the 32-beam 'fast' one (as tp eval and tp run --data-preset fast)")
-    p.add_argument("--lidar", dest="data_preset", choices=["paper", "fast"], default=argparse.SUPPRESS,
+    p.add_argument("--data-preset", choices=["paper", "fast", "v1"], default="paper",
+                   help="the synthetic dataset preset: 'paper' (default; the world of the lite-120m training data: "
+                        "mixed scene kinds and sensors), 'fast' (that world through one 32-beam LiDAR) or 'v1' "
+                        "(the first world, on which the v1 weights were trained)")
+    p.add_argument("--lidar", dest="data_preset", choices=["paper", "fast", "v1"], default=argparse.SUPPRESS,
                    help=argparse.SUPPRESS)  # the old name of --data-preset
     p.add_argument("--start", type=int, default=0, metavar="I", help="dataset index of the first scene (default 0)")
     p.add_argument("--quiet", action="store_true", help="no line per scene, only the summary")
@@ -209,7 +210,7 @@ def _check_new_folder(out: Path, flag: str) -> Path:
 
 
 def synthetic_dataset(lidar: str, split: str, seed: int, num_frames: int) -> Any:
-    """The synthetic dataset of a LiDAR preset ("paper" or "fast"), as DATASETS builds it."""
+    """The synthetic dataset of a preset ("paper", "fast" or "v1"), as DATASETS builds it."""
     import tp_plugin.data.synthetic  # noqa: F401  (registers the synthetic dataset)
     from tp_plugin.registries import DATASETS, load_builtins
 

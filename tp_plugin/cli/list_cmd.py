@@ -35,7 +35,7 @@ def registries_listed(every: bool) -> list[Any]:
     if not every:
         return [registries.MODELS]
     return [registries.MODELS, registries.ENCODERS, registries.BACKBONES, registries.MEMORY, registries.MOTION,
-            registries.HEADS, registries.DATASETS]
+            registries.HEADS, registries.DATASETS, registries.SCENES]
 
 
 def _rows(reg: Any, pattern: str | None) -> list[dict[str, Any]]:

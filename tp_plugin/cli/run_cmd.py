@@ -4,23 +4,27 @@
 (one float32 (N, 4) .npy per scan and a poses.jsonl). Detections go to `--out PRED.jsonl` in
 `tp eval`'s format. Bad scan files and time gaps are reported by name and the run goes on.
 `--weights NAME` without DIR runs shipped weights (exported once into a cache folder); with DIR it
-checks that DIR was exported from them.
+checks that DIR was exported from them. Each frame's line and the summary count the boxes (at
+--score-threshold) with fewer than 3 points of their own scan inside, "unsupported", and those with
+none (tp_plugin.runtime.stream, tp_plugin.eval.support): measured on the model's output, never a filter.
 """
 
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
 from collections.abc import Iterator
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from .errors import CLIError, check_output, drop_stdout
+
+if TYPE_CHECKING:
+    from tp_plugin.runtime.stream import FrameResult, RunSummary, StreamItem
 
 # the option that sets each BreakPolicy / PostprocessConfig field, for error messages
 FLAGS = {"max_time_gap_s": "--max-time-gap", "max_translation_m": "--max-translation",
          "max_rotation_rad": "--max-rotation", "score_threshold": "--score-threshold"}
-DATA_PRESETS = ("auto", "fast", "paper")
+DATA_PRESETS = ("auto", "fast", "paper", "v1")
 """--data-preset choices: the synthetic dataset's presets, or auto (chosen by the model's range)."""
 
 
@@ -40,8 +44,8 @@ def register(sub: Any) -> None:
     p.add_argument("--frames", type=int, default=20, help="synthetic: number of scans (default 20)")
     p.add_argument("--seed", type=int, default=0, help="synthetic: world seed (default 0)")
     p.add_argument("--data-preset", choices=DATA_PRESETS, default="auto",
-                   help="synthetic: the dataset preset, 32-beam 'fast' or 128-beam 'paper' LiDAR (auto: paper for "
-                        "grids over 50 m)")
+                   help="synthetic: the dataset preset, 'paper' (mixed scenes and sensors), 'fast' (one 32-beam "
+                        "LiDAR) or 'v1' (the first world) (auto: paper for grids over 50 m)")
     p.add_argument("--lidar", dest="data_preset", choices=DATA_PRESETS, default=argparse.SUPPRESS,
                    help=argparse.SUPPRESS)  # the old name of --data-preset
     p.add_argument("--out", default=None, metavar="PRED.jsonl", help="write detections as JSON Lines")
@@ -107,8 +111,9 @@ def _drive(args: argparse.Namespace) -> Any:
         raise CLIError(str(exc)) from None
 
 
-def _synthetic(args: argparse.Namespace, detector: Any) -> Iterator[tuple[str, Any, Any, bool]]:
+def _synthetic(args: argparse.Namespace, detector: Any) -> Iterator[StreamItem]:
     from tp_plugin.runtime.sources import synthetic_sequence
+    from tp_plugin.runtime.stream import synthetic_items
 
     if not 1 <= args.frames <= 10_000:
         raise CLIError(f"--frames must be in [1, 10000], got {args.frames}")
@@ -117,20 +122,7 @@ def _synthetic(args: argparse.Namespace, detector: Any) -> Iterator[tuple[str, A
     preset = args.data_preset
     if preset == "auto":
         preset = "paper" if detector.grid.x_range[1] - detector.grid.x_range[0] > 50.0 else "fast"
-    seq = synthetic_sequence(args.frames, seed=args.seed, grid=detector.grid, preset=preset)
-    for k, (scan, boxes) in enumerate(zip(seq.scans, seq.boxes, strict=True)):
-        yield synthetic_frame_id(seq.sequence_id, len(seq.scans) - 1 - k), scan, boxes, False
-
-
-def synthetic_frame_id(keyframe_id: str, back: int) -> str:
-    """The frame id of the scan `back` scans before a synthetic keyframe: the keyframe's own dataset id
-    (what `tp viz --data synthetic` and `tp eval` call it), `<id>-pastNN` before it, as `tp data` names files."""
-    return keyframe_id if back == 0 else f"{keyframe_id}-past{back:02d}"
-
-
-def _drive_stream(drive: Any, warn: _Warnings) -> Iterator[tuple[str, Any, Any, bool]]:
-    for item in drive.scans(on_issue=lambda issue: warn(str(issue))):
-        yield item.frame_id, item.scan, None, item.after_gap
+    return synthetic_items(synthetic_sequence(args.frames, seed=args.seed, grid=detector.grid, preset=preset))
 
 
 class _Warnings:
@@ -199,27 +191,26 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     torch.set_num_threads(1)  # torch only decodes here; its spinning pool would slow onnxruntime's threads
+    from tp_plugin.runtime.stream import RunSummary, drive_items, run_stream
+
     detector = _detector(args, directory)
     warn, stdout = _Warnings(args.quiet), _Stdout()
-    stream = _synthetic(args, detector) if drive is None else _drive_stream(drive, warn)
-    predictions, truth, totals, resets = {}, {}, [], 0
-    for name, scan, gt, after_gap in stream:
-        boxes = detector.step(scan, force_reset="after a gap in the recording" if after_gap else None)
-        info = detector.last
-        predictions[name] = boxes
-        if gt is not None:
-            truth[name] = gt
-        totals.append(info.latency_ms["total"])
-        resets += info.reset
+    items = _synthetic(args, detector) if drive is None else drive_items(drive, lambda issue: warn(str(issue)))
+    results = []
+    for result in run_stream(detector, items):
+        results.append(result)
+        info = result.info
         if info.reset and info.index > 0:
-            warn(f"{name}: state reset ({info.reason})")
+            warn(f"{result.frame_id}: state reset ({info.reason})")
         if not args.quiet:
-            stdout.say(format_step(name, info))
+            stdout.say(format_step(result))
         if stdout.closed and out is None and gt_out is None:
             break  # the reader has gone (`| head`) and no file keeps the results: stop quietly
     warn.close()
-    if not totals:
+    if not results:
         raise CLIError(f"{args.scans}: no usable scans")
+    predictions = {r.frame_id: r.boxes for r in results}
+    truth = {r.frame_id: r.truth for r in results if r.truth is not None}
     wrote = []  # the files first, then what is printed: a reader that stops early loses no result
     for path, flag, boxes, what in ((out, "--out", predictions, f"detections of {len(predictions)} frames"),
                                     (gt_out, "--gt", truth, "ground-truth boxes")):
@@ -230,22 +221,25 @@ def run(args: argparse.Namespace) -> int:
         except OSError as exc:
             raise CLIError(f"{flag}: cannot write {path} ({exc.strerror or exc})") from None
         wrote.append(f"wrote {n} {what} to {path}")
-    stdout.say(format_summary(detector, totals, resets, sum(len(b) for b in predictions.values())), *wrote)
+    stdout.say(format_summary(RunSummary.of(detector, results)), *wrote)
     return 0
 
 
-def format_step(name: str, info: Any) -> str:
+def format_step(result: FrameResult) -> str:
+    """A frame's line: state, points, boxes and how many of them are unsupported, per-stage latency."""
+    info, support = result.info, result.support
     lat = info.latency_ms
     state = "reset" if info.reset else "carry"
-    return (f"{name}  {state}  points {info.num_points:>7} ({info.num_valid} in range)  boxes {info.num_boxes:>4}  "
+    return (f"{result.frame_id}  {state}  points {info.num_points:>7} ({info.num_valid} in range)  "
+            f"boxes {support.boxes:>4} ({support.unsupported} unsupported, {support.empty} empty)  "
             f"prepare {lat['prepare']:6.1f} ms  encoder {lat['encoder']:6.1f} ms  dense {lat['dense']:7.1f} ms  "
             f"post {lat['postprocess']:5.1f} ms  total {lat['total']:7.1f} ms")
 
 
-def format_summary(detector: Any, totals: list[float], resets: int, boxes: int) -> str:
-    med = statistics.median(totals)
-    steady = totals[1:] or totals  # the first frame pays onnxruntime's warm-up
-    kind = "recurrent" if detector.recurrent else "single-pass"
-    return (f"{len(totals)} frames of {detector.manifest.model} ({kind}): latency median {med:.1f} ms "
-            f"(after the first frame {statistics.median(steady):.1f} ms, "
-            f"max {max(steady):.1f} ms), {resets} state reset(s), {boxes} boxes")
+def format_summary(s: RunSummary) -> str:
+    """The end-of-run line of a RunSummary."""
+    kind = "recurrent" if s.recurrent else "single-pass"
+    return (f"{s.frames} frames of {s.model} ({kind}): latency median {s.latency_median_ms:.1f} ms "
+            f"(after the first frame {s.steady_median_ms:.1f} ms, max {s.steady_max_ms:.1f} ms), "
+            f"{s.resets} state reset(s), {s.boxes} boxes, {s.unsupported} unsupported (fewer than "
+            f"{s.min_points} points of their scan inside; {s.empty} with none)")

@@ -1,7 +1,7 @@
 """`tp show NAME`: the full default (or preset) config of anything `tp list --all` lists, or its JSON schema.
 
 NAME is looked up among the models first, then in every component registry (encoders, backbones,
-memory, motion, heads, datasets); `--kind` picks the registry when a name is in several. In
+memory, motion, heads, datasets, scenes); `--kind` picks the registry when a name is in several. In
 `--schema` a nested component field lists every registered type it accepts (`oneOf`), each with
 its full schema under `$defs` as `<kind>.<name>`.
 """
@@ -16,7 +16,7 @@ from typing import Any
 from .errors import CLIError
 from .list_cmd import registries_listed
 
-KINDS = ("model", "encoder", "backbone", "memory", "motion", "head", "dataset")
+KINDS = ("model", "encoder", "backbone", "memory", "motion", "head", "dataset", "scene")
 
 
 def register(sub: Any) -> None:

@@ -42,6 +42,9 @@ class Scan:
     points: np.ndarray
     timestamp: float
     pose: np.ndarray  # (4, 4) float64, world <- ego
+    # (N,) int16 laser (ring) index of each point, 0 the lowest beam, when the source knows it (the synthetic
+    # world does; recorded drives and ZOD do not): beam subsampling in training reads it
+    beam: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.points = np.asarray(self.points, dtype=np.float32)
@@ -50,6 +53,10 @@ class Scan:
             raise ValueError(f"Scan.points must have shape (N, >=4), got {self.points.shape}")
         if self.pose.shape != (4, 4):
             raise ValueError(f"Scan.pose must have shape (4, 4), got {self.pose.shape}")
+        if self.beam is not None:
+            self.beam = np.asarray(self.beam, dtype=np.int16)
+            if self.beam.shape != (len(self.points),):
+                raise ValueError(f"Scan.beam must have shape ({len(self.points)},), got {self.beam.shape}")
 
 
 @dataclass(init=False)  # the __init__ below fills `ignore` and `track_id` when they are not given

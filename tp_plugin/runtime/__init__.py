@@ -1,7 +1,9 @@
 """Streaming inference of an exported model on onnxruntime: `StreamingDetector(DIR).step(scan) -> Boxes`.
 
 Submodules: detector (StreamingDetector, StepInfo), breaks (BreakPolicy, sequence_break),
-session (GraphSession: one graph on onnxruntime), egomotion (the ego map fed to dense.onnx).
+session (GraphSession: one graph on onnxruntime), egomotion (the ego map fed to dense.onnx),
+stream (`tp run` as a library: `run_stream(detector, items)` -> FrameResult per scan with the support of
+its boxes, RunSummary).
 """
 
 from __future__ import annotations
@@ -14,6 +16,12 @@ _EXPORTS = {
     "BreakPolicy": "breaks",
     "sequence_break": "breaks",
     "GraphSession": "session",
+    "StreamItem": "stream",
+    "FrameResult": "stream",
+    "RunSummary": "stream",
+    "run_stream": "stream",
+    "drive_items": "stream",
+    "synthetic_items": "stream",
 }
 
 __getattr__, __all__ = lazy_exports(__name__, _EXPORTS)

@@ -24,6 +24,7 @@ from tp_plugin.models.protocol import ModelInputs
 
 from .augment import AugmentConfig, augment_frame
 from .frames import FrameSource
+from .gt_sampling import ObjectBank
 from .sampling import SampleRequest
 from .targets import HeadTargets, assign_targets
 
@@ -56,10 +57,12 @@ def scans_read(model: Any, num_past: int) -> int:
 class TrainFrames(torch.utils.data.Dataset[TrainSample]):
     """Map-style dataset over a frame source, indexed by SampleRequest (see the module docstring)."""
 
-    def __init__(self, cache: FrameSource, model: Any, augment: AugmentConfig) -> None:
+    def __init__(self, cache: FrameSource, model: Any, augment: AugmentConfig, bank: ObjectBank | None = None) -> None:
         self.cache = cache
         self.model = model
         self.augment = augment
+        self.bank = bank  # ground-truth sampling's objects (augment.gt_sampling), pasted inside the pillar grid
+        self.region = (tuple(model.grid.x_range), tuple(model.grid.y_range))
 
     def __len__(self) -> int:
         return len(self.cache.dataset)
@@ -68,7 +71,8 @@ class TrainFrames(torch.utils.data.Dataset[TrainSample]):
         num_scans = scans_read(self.model, request.num_past)
         cached = self.cache.frame(request.index, num_scans)
         rng = np.random.default_rng(request.seed)
-        frame = augment_frame(cached.frame, self.augment, rng) if self.augment.enabled else cached.frame
+        frame = (augment_frame(cached.frame, self.augment, rng, self.bank, self.region) if self.augment.enabled
+                 else cached.frame)
         return TrainSample(frame, request.seed, cached.skipped)
 
 

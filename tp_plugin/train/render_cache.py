@@ -11,10 +11,12 @@ Each scan is rendered once and written atomically (temp file + rename) under
 does not change any scene), the crop margin and CACHE_FORMAT, so a cache is shared by every run
 and every epoch over the same world, whatever its length.
 
-Points are cropped at write time to the annotated region (x_range, y_range) grown by `margin`
-metres on every side, each scan in its own ego frame: the models only read the annotated region,
-and the margin keeps what past scans of a moving ego will show there once motion-compensated. The
-per-box point counts are taken before the crop, so they equal `SyntheticDataset.render`'s.
+Points are cropped at write time to the disc about the ego that holds the annotated region (x_range,
+y_range) turned by any angle, grown by `margin` metres, each scan in its own ego frame: the models only
+read the annotated region, a global rotation of the sample in training (augment.py) may bring any
+azimuth into it, and the margin keeps what past scans of a moving ego, or a translated sample, show
+there. Each scan keeps the beam (ring) index of its points, for beam subsampling. The per-box point
+counts are taken before the crop, so they equal `SyntheticDataset.render`'s.
 
 Two DataLoader workers rendering the same scan both write the same bytes and the last rename wins;
 a truncated or corrupt file is re-rendered with a warning.
@@ -43,11 +45,12 @@ from tp_plugin.data.types import Boxes, Frame, Scan, dataset_index
 if TYPE_CHECKING:
     from numpy.typing import ArrayLike
 
-CACHE_FORMAT = 1
-"""Bumped whenever the file layout or content changes; part of the key, so old caches are not read."""
+CACHE_FORMAT = 2
+"""Bumped whenever the file layout or content changes; part of the key, so old caches are not read.
+2: the rotation-ready disc crop and the per-point beam index (the v2 world)."""
 
 _BOX_FIELDS = ("center", "size", "yaw", "label", "track_id", "rows")
-_SCAN_FIELDS = ("points", "timestamp", "pose", "counts")
+_SCAN_FIELDS = ("points", "timestamp", "pose", "counts", "beam")
 _LOAD_ERRORS = (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile)
 _T = TypeVar("_T")
 
@@ -87,6 +90,13 @@ def cache_key(dataset: SyntheticDataset, margin: float) -> str:
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
+def crop_radius(x_range: tuple[float, float], y_range: tuple[float, float], margin: float) -> float:
+    """Radius of the disc about the ego that holds the x_range x y_range rectangle at any rotation, plus margin."""
+    far_x = max(abs(x_range[0]), abs(x_range[1]))
+    far_y = max(abs(y_range[0]), abs(y_range[1]))
+    return float(math.hypot(far_x, far_y) + margin)
+
+
 def _npz_bytes(**arrays: ArrayLike) -> bytes:
     buf = io.BytesIO()
     np.savez(buf, allow_pickle=True, **arrays)  # numpy's default, named so no array can be taken for it
@@ -110,9 +120,7 @@ class RenderCache:
         self.key = cache_key(dataset, self.margin)
         self.folder = Path(root) / self.key[:16]
         self.stats = CacheStats()
-        s = dataset.settings
-        self._x = (s.x_range[0] - self.margin, s.x_range[1] + self.margin)
-        self._y = (s.y_range[0] - self.margin, s.y_range[1] + self.margin)
+        self.radius = crop_radius(dataset.settings.x_range, dataset.settings.y_range, self.margin)
         self._write_world()
 
     def _write_world(self) -> None:
@@ -195,15 +203,16 @@ class RenderCache:
         return index
 
     # -- rendering ------------------------------------------------------------------------------
-    def _crop(self, points: np.ndarray) -> np.ndarray:
-        x, y = points[:, 0], points[:, 1]
-        keep = (x >= self._x[0]) & (x <= self._x[1]) & (y >= self._y[0]) & (y <= self._y[1])
-        return np.ascontiguousarray(points[keep])
+    def _crop(self, scan: Scan) -> Scan:
+        x, y = scan.points[:, 0].astype(np.float64), scan.points[:, 1].astype(np.float64)
+        keep = np.flatnonzero(x * x + y * y <= self.radius**2)
+        beam = None if scan.beam is None else scan.beam[keep]
+        return Scan(np.ascontiguousarray(scan.points[keep]), scan.timestamp, scan.pose, beam)
 
     def _render_scan(self, scene: Scene, back: int, rows: np.ndarray) -> tuple[Scan, np.ndarray]:
         scan, owner = self.dataset.scan(scene, back)
         per_agent = np.bincount(owner[owner >= 0], minlength=len(scene.agents))
-        return Scan(self._crop(scan.points), scan.timestamp, scan.pose), per_agent[rows].astype(np.int64)
+        return self._crop(scan), per_agent[rows].astype(np.int64)
 
     def __repr__(self) -> str:
         return f"RenderCache({self.folder}, margin={self.margin:g})"
@@ -286,11 +295,14 @@ class _FrameLoader:
         data = self._load(path, _SCAN_FIELDS, lambda d: _valid_scan(d, len(rows)))
         if data is not None:
             self.cache.stats.hits += 1
-            return Scan(data["points"], float(data["timestamp"]), data["pose"]), data["counts"].astype(np.int64)
+            beam = data["beam"] if len(data["beam"]) == len(data["points"]) else None  # (0,): not known
+            scan = Scan(data["points"], float(data["timestamp"]), data["pose"], beam)
+            return scan, data["counts"].astype(np.int64)
         start = time.perf_counter()
         scan, counts = self.cache._render_scan(self.scene(), back, rows)
+        beam = np.zeros(0, np.int16) if scan.beam is None else scan.beam
         self._write(path, points=scan.points, timestamp=np.float64(scan.timestamp), pose=scan.pose,
-                    counts=counts)
+                    counts=counts, beam=beam)
         self.cache.stats.renders += 1
         self.cache.stats.render_seconds += time.perf_counter() - start
         return scan, counts
@@ -307,4 +319,5 @@ def _valid_scan(data: dict[str, np.ndarray], num_boxes: int) -> bool:
     """Whether loaded scan arrays have the shapes a scan of a frame with `num_boxes` boxes must have."""
     points = data["points"]
     return (points.ndim == 2 and points.shape[1] >= 4 and data["pose"].shape == (4, 4)
-            and data["timestamp"].shape == () and data["counts"].shape == (num_boxes,))
+            and data["timestamp"].shape == () and data["counts"].shape == (num_boxes,)
+            and data["beam"].shape in ((0,), (len(points),)))

@@ -34,6 +34,7 @@ from .checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 from .config import TrainConfig, train_config_dict, validate_train_config
 from .evaluate import evaluate_model
 from .frames import frame_source
+from .gt_sampling import ObjectBank
 from .losses import class_weights, detection_loss, init_class_bias
 from .render_cache import RenderCache
 from .sampling import TrainBatchSampler, seed_worker
@@ -182,6 +183,7 @@ class _Run:
         except ValueError as exc:
             raise TrainError(f"train_data / batch_size: {exc}") from None
         self.step, self.best = 0, {"nds": -1.0, "step": None}
+        self._bank: ObjectBank | None = None
         if resume:
             self._resume()
         self.forward: nn.Module = _ForwardTrain(self.model, cfg.cycle.grad_steps)  # DDP wraps it under torchrun
@@ -244,11 +246,23 @@ class _Run:
         _log(f"resumed {self.run_dir} at step {self.step} from {latest.name}", self.dist)
 
     def _loader(self) -> torch.utils.data.DataLoader:
-        frames = TrainFrames(self.train_cache, self.model, self.cfg.data.augment)
+        frames = TrainFrames(self.train_cache, self.model, self.cfg.data.augment, self._object_bank())
         workers = self.cfg.data.workers
         return torch.utils.data.DataLoader(frames, batch_sampler=self.sampler, collate_fn=Collator(self.model),
                                            num_workers=workers, worker_init_fn=seed_worker if workers else None,
                                            persistent_workers=False, prefetch_factor=2 if workers else None)
+
+    def _object_bank(self) -> ObjectBank | None:
+        """Ground-truth sampling's bank from the first training keyframes, when augment.gt_sampling is on."""
+        cfg = self.cfg.data.augment.gt_sampling
+        if not (self.cfg.data.augment.enabled and cfg.enabled):
+            return None
+        if self._bank is None:
+            count = min(cfg.bank_frames, len(self.train_ds))
+            self._bank = ObjectBank.collect((self.train_cache.frame(i, 1).frame for i in range(count)), cfg)
+            found = ", ".join(f"{n} {name}" for name, n in self._bank.counts().items()) or "no objects"
+            _log(f"ground-truth sampling: {found} from {count} training keyframes", self.dist)
+        return self._bank
 
     def _prewarm(self) -> None:
         if not self.cfg.data.prewarm or not self.dist.is_main:

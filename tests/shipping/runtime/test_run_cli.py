@@ -19,7 +19,8 @@ from tp_plugin.eval.jsonl import read_boxes_jsonl
 TP = Path(sys.executable).parent / "tp"
 DRIVE = Path(__file__).resolve().parents[2] / "assets" / "real_lidar" / "os1_drive"  # the shipped Ouster drive
 STREAM_MODEL = os.environ.get("TP_TEST_STREAM_MODEL", "timepillars")
-FRAME_LINE = re.compile(r"^(\S+)  (carry|reset)  points +\d+ \(\d+ in range\)  boxes +(\d+)  prepare +[\d.]+ ms  "
+FRAME_LINE = re.compile(r"^(\S+)  (carry|reset)  points +\d+ \(\d+ in range\)  boxes +(\d+) \((\d+) unsupported, "
+                        r"(\d+) empty\)  prepare +[\d.]+ ms  "
                         r"encoder +[\d.]+ ms  dense +[\d.]+ ms  post +[\d.]+ ms  total +[\d.]+ ms$")
 
 

@@ -3,15 +3,22 @@
 from .config import PRESETS, SPLIT_OFFSETS, LidarConfig, SyntheticConfig
 from .dataset import RenderedFrame, SyntheticDataset, build_synthetic
 from .lidar import LidarReturn, SpinningLidar
-from .scene import Scene, generate_scene
+from .scene import Agents, EgoTrack, Scene
+from .scenes import SceneGenerator, SceneKindConfig, SceneMixture
+from .scenes.corridor import generate_scene
 
 __all__ = [
     "PRESETS",
     "SPLIT_OFFSETS",
+    "Agents",
+    "EgoTrack",
     "LidarConfig",
     "LidarReturn",
     "RenderedFrame",
     "Scene",
+    "SceneGenerator",
+    "SceneKindConfig",
+    "SceneMixture",
     "SpinningLidar",
     "SyntheticConfig",
     "SyntheticDataset",

@@ -1,5 +1,8 @@
 """The synthetic world as a map-style dataset of annotated keyframes (ZOD-like) and of sequences.
 
+Each scene is built by one of the config's scene kinds (`scenes`, chosen by weight per scene id) and
+seen by its own LiDAR (drawn from `sensors` per scene id, or the one `lidar`), over its own ground.
+
 `ds[i]` is a Frame: the keyframe scan, its `num_past` past scans (newest first) at `scan_period`
 spacing and the keyframe's boxes in the keyframe's ego frame. A box is `ignore` when its object has
 no point in any of those scans. `ds.sequence(i, n)` gives the n consecutive scans of scene i that end
@@ -14,6 +17,7 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -21,9 +25,13 @@ from registry import to_dict
 from tp_plugin.registries import DATASETS
 
 from ..types import Boxes, Frame, Scan, Sequence, dataset_index
-from .config import PRESETS, SPLIT_OFFSETS, LidarConfig, Split, SyntheticConfig
+from .config import PRESETS, SPLIT_OFFSETS, LidarConfig, SyntheticConfig
 from .lidar import SpinningLidar
-from .scene import Scene, generate_scene
+from .scene import Scene
+from .scenes.mixture import SceneMixture
+
+NOISE_STREAM = 3  # scan noise: generator (seed, scene id, NOISE_STREAM, scans before the keyframe)
+SENSOR_STREAM = 12  # the scene's sensor draw: generator (seed, scene id, SENSOR_STREAM)
 
 
 @dataclass
@@ -35,34 +43,26 @@ class RenderedFrame:
 
 
 class SyntheticDataset:
-    """Annotated keyframes of the synthetic LiDAR world; see the module docstring."""
+    """Annotated keyframes of the synthetic LiDAR world; see the module docstring.
 
-    def __init__(
-        self,
-        num_frames: int = 1000,
-        *,
-        split: Split = "train",
-        seed: int = 0,
-        num_past: int = 10,
-        scan_period: float = 0.1,
-        x_range: tuple[float, float] = (0.0, 120.0),
-        y_range: tuple[float, float] = (-40.0, 40.0),
-        density: float = 1.0,
-        clutter: float = 1.0,
-        lidar: LidarConfig | None = None,
-    ) -> None:
-        cfg = SyntheticConfig(num_frames=num_frames, split=split, seed=seed, num_past=num_past,
-                              scan_period=scan_period, x_range=x_range, y_range=y_range, density=density,
-                              clutter=clutter, lidar=lidar if lidar is not None else LidarConfig())
-        self.settings = cfg
-        self.config = {"type": "synthetic", **to_dict(cfg)}
-        self.lidar = SpinningLidar(cfg.lidar)
+    `SyntheticDataset(num_frames, **fields)` validates the fields as a SyntheticConfig (`split`, `seed`,
+    `num_past`, `scenes`, `lidar`, ...); `from_config` takes a validated one.
+    """
+
+    def __init__(self, num_frames: int = 1000, **fields: Any) -> None:
+        self._setup(SyntheticConfig(num_frames=num_frames, **fields))
 
     @classmethod
     def from_config(cls, cfg: SyntheticConfig) -> SyntheticDataset:
-        return cls(cfg.num_frames, split=cfg.split, seed=cfg.seed, num_past=cfg.num_past,
-                   scan_period=cfg.scan_period, x_range=cfg.x_range, y_range=cfg.y_range,
-                   density=cfg.density, clutter=cfg.clutter, lidar=cfg.lidar)
+        ds = cls.__new__(cls)
+        ds._setup(cfg)
+        return ds
+
+    def _setup(self, cfg: SyntheticConfig) -> None:
+        self.settings = cfg
+        self.config = {"type": "synthetic", **to_dict(cfg)}
+        self.scenes = SceneMixture(cfg.scenes)
+        self._sensors: dict[LidarConfig, SpinningLidar] = {}
 
     # -- indexing -------------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -80,21 +80,43 @@ class SyntheticDataset:
         return f"synthetic-{s.split}-s{s.seed}-{self._index(index):06d}"
 
     def scene(self, index: int, num_scans: int | None = None) -> Scene:
-        """Scene `index`, populated for `num_scans` scans up to its keyframe (default: 1 + num_past)."""
+        """Scene `index`, populated for `num_scans` scans up to its keyframe (default: 1 + num_past);
+        without its road users when the config says `road_users: false`."""
         s = self.settings
         n = s.num_past + 1 if num_scans is None else num_scans
-        return generate_scene(s.seed, self.scene_id(index), (n - 1) * s.scan_period, s.density, s.clutter)
+        scene = self.scenes.generate(s.seed, self.scene_id(index), (n - 1) * s.scan_period, s.density, s.clutter)
+        return scene if s.road_users else scene.without_road_users()
+
+    def sensor_config(self, scene_id: int) -> LidarConfig:
+        """The LiDAR of scene `scene_id` (a world-wide id, see `scene_id`): drawn from `sensors` with a
+        generator of its own (seed, scene id, SENSOR_STREAM), or the one `lidar` when sensors is empty."""
+        s = self.settings
+        if not s.sensors:
+            return s.lidar
+        return LidarConfig.sample(np.random.default_rng([s.seed, scene_id, SENSOR_STREAM]), s.sensors)
+
+    def sensor(self, scene_id: int) -> SpinningLidar:
+        """The SpinningLidar of scene `scene_id` (the last few are kept)."""
+        cfg = self.sensor_config(scene_id)
+        lidar = self._sensors.pop(cfg, None) or SpinningLidar(cfg)
+        self._sensors[cfg] = lidar  # most recent last
+        while len(self._sensors) > 8:
+            del self._sensors[next(iter(self._sensors))]
+        return lidar
 
     # -- rendering ------------------------------------------------------------------------------
     def scan(self, scene: Scene, back: int) -> tuple[Scan, np.ndarray]:
-        """The scan `back` scans before the keyframe (0: the keyframe) and each point's agent row
-        (-1: ground or clutter). Its noise depends only on (seed, scene, back)."""
+        """The scan `back` scans before the keyframe (0: the keyframe), with each point's beam (0 the
+        lowest), and each point's agent row (-1: ground or static). Its noise depends only on (seed,
+        scene, back)."""
         t = -back * self.settings.scan_period
         prims = scene.ego_primitives(t)
-        rng = np.random.default_rng([self.settings.seed, scene.scene_id, 3, back])
-        ret = self.lidar.cast(prims, rng)
+        rng = np.random.default_rng([self.settings.seed, scene.scene_id, NOISE_STREAM, back])
+        lidar = self.sensor(scene.scene_id)
+        ground = scene.ego_ground(t)
+        ret = lidar.cast(prims, rng) if ground is None else lidar.cast(prims, rng, ground=ground)
         owner = np.where(ret.primitive >= 0, prims.instance[np.maximum(ret.primitive, 0)], -1)
-        return Scan(ret.points, t, scene.ego_pose(t)), owner
+        return Scan(ret.points, t, scene.ego_pose(t), ret.ray // lidar.columns), owner
 
     def _render(self, scene: Scene, num_scans: int) -> tuple[list[Scan], np.ndarray]:
         """The last num_scans scans up to the keyframe, oldest first, and per-agent point counts."""
@@ -160,7 +182,7 @@ class SyntheticDataset:
     def __repr__(self) -> str:
         s = self.settings
         return (f"SyntheticDataset({len(self)} frames, split={s.split!r}, seed={s.seed}, "
-                f"num_past={s.num_past}, lidar={s.lidar.beams} beams x {s.lidar.columns} columns)")
+                f"num_past={s.num_past}, scenes={self.scenes!r})")
 
 
 @DATASETS.register("synthetic", config=SyntheticConfig, presets=PRESETS,

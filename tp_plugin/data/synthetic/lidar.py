@@ -2,13 +2,13 @@
 
 Each primitive is tested only against the rays inside its angular bounding box (a range of
 columns times a range of beams, from its footprint and height), so a scan costs about the number of
-rays that can hit something, with no per-ray Python loop. The nearest hit wins (occlusion).
+rays that can hit something, with no per-ray Python loop. The nearest hit wins (occlusion); rays
+that hit nothing (the sky) return nothing.
 
-Returns fade with range like a real sensor's: a return is detected with a probability that falls
-smoothly around an effective range r_eff = max_range * sqrt(rho * sqrt(cos(incidence)) / 0.8),
-so dark, small and grazing targets (far ground, pedestrians) disappear first; on top of that a
-uniform dropout and Gaussian range noise. Intensity is the calibrated reflectivity seen at that
-incidence, in [0, 1], like Ouster's or ZOD's normalised intensity.
+The beams are the preset's elevation table (sensors.py) or the generated v1 pattern; the ground is
+the plane z = 0 of the first world (`ground=None`) or a `Ground` (a hinge with a grade, material
+patches). Which hits become points, their range noise and intensity is the config's return model
+(returns.py): `v1` (the first world's fading) or `physical` (received power against a threshold).
 """
 
 from __future__ import annotations
@@ -18,18 +18,24 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import LidarConfig
+from .ground import Ground
 from .primitives import BOX, CYLINDER, ELLIPSOID, Primitives, intersect_local, surface_normals
+from .returns import RETURN_MODELS
 
-REFERENCE_REFLECTIVITY = 0.8  # a target this bright at normal incidence is seen up to max_range
-GROUND_REFLECTIVITY = 0.22  # asphalt, in the sensor's near-infrared
-FALLOFF_WIDTH = 0.08  # relative width of the detection-probability edge around r_eff
+GROUND_REFLECTIVITY = 0.22  # the first world's asphalt (ground=None), in the sensor's near-infrared
 
 GROUND = -1  # primitive index of ground returns
 NO_HIT = -2
 
 
 def beam_elevations(cfg: LidarConfig) -> np.ndarray:
-    """Sorted beam elevations in radians: a uniform spread plus a denser band around the horizon."""
+    """Sorted beam elevations in radians: the preset's table, or the generated v1 pattern (a uniform
+    spread plus a denser band around the horizon)."""
+    table = cfg.sensor.elevations
+    if table is not None:
+        return np.deg2rad(np.asarray(table, np.float64))
+    assert cfg.beams is not None and cfg.focus_fraction is not None  # LidarConfig checks the v1 pattern
+    assert cfg.vertical_fov is not None and cfg.focus_fov is not None
     n_focus = round(cfg.beams * cfg.focus_fraction)
     n_wide = cfg.beams - n_focus
     lo, hi = cfg.vertical_fov
@@ -42,11 +48,12 @@ def beam_elevations(cfg: LidarConfig) -> np.ndarray:
 
 @dataclass
 class LidarReturn:
-    """One sweep: points (N, 4) x, y, z, intensity in the ego frame; the primitive each came from."""
+    """One sweep: points (N, 4) x, y, z, intensity in the ego frame; the primitive and ray of each."""
 
     points: np.ndarray  # float32
     primitive: np.ndarray  # (N,) int64 index into the primitive table, GROUND for the ground
     ray: np.ndarray  # (N,) int64 ray index beam * columns + column
+    beam: np.ndarray  # (N,) int64 beam index (ray // columns), 0 the lowest beam
 
 
 class SpinningLidar:
@@ -58,6 +65,8 @@ class SpinningLidar:
         self.columns = cfg.columns
         self.az_step = 2.0 * np.pi / self.columns
         self.origin = np.array([0.0, 0.0, cfg.sensor_height])
+        self.returns = RETURN_MODELS[cfg.returns]
+        self.range_limit = self.returns.range_limit(cfg)  # no return from beyond (culling too)
 
     @property
     def num_rays(self) -> int:
@@ -121,7 +130,7 @@ class SpinningLidar:
         k_hi = np.floor((az_c + half_w - az_offset) / self.az_step + 1e-9).astype(np.int64)
         c_cnt = np.where(full, self.columns, np.clip(k_hi - k_lo + 1, 0, self.columns))
         k_lo = np.where(full, 0, k_lo)
-        reach = d_min <= self.cfg.max_range
+        reach = d_min <= self.range_limit
         c_cnt = np.where(reach, c_cnt, 0)
         return k_lo, c_cnt, b_lo, np.maximum(b_cnt, 0)
 
@@ -142,8 +151,10 @@ class SpinningLidar:
         return pid, beam, col, counts
 
     # -- casting ----------------------------------------------------------------------------------
-    def cast(self, prims: Primitives, rng: np.random.Generator, ideal: bool = False) -> LidarReturn:
-        """One sweep against primitives given in the ego frame (ground plane z = 0).
+    def cast(self, prims: Primitives, rng: np.random.Generator, ideal: bool = False,
+             ground: Ground | None = None) -> LidarReturn:
+        """One sweep against primitives given in the ego frame, over `ground` (None: the first world's
+        plane z = 0, reflectivity GROUND_REFLECTIVITY, exactly as before grounds existed).
 
         `ideal` returns every geometric hit within range, with no noise, dropout or fading.
         """
@@ -156,9 +167,7 @@ class SpinningLidar:
         az = az_offset + np.arange(n_cols) * self.az_step
         ca, sa = np.cos(az), np.sin(az)
         h = self.origin[2]
-        with np.errstate(divide="ignore"):
-            t_ground = np.where(se < -1e-9, h / -se, np.inf)
-        t_best = np.repeat(t_ground, n_cols)
+        t_best = self._ground_distances(ground, ce, se, ca, sa)
         hit = np.where(np.isfinite(t_best), GROUND, NO_HIT)
         pid, beam, col, counts = self._pairs(prims, az_offset)
         if len(pid):
@@ -169,33 +178,14 @@ class SpinningLidar:
             np.minimum.at(t_best, ray, t)
             win = t == t_best[ray]
             hit[ray[win]] = pid[win]
-        valid = (hit != NO_HIT) & (t_best >= cfg.min_range) & (t_best <= cfg.max_range)
+        valid = (hit != NO_HIT) & (t_best >= cfg.min_range) & (t_best <= self.range_limit)
         rays = np.flatnonzero(valid)
         r = t_best[rays]
         src = hit[rays]
         b, c = rays // n_cols, rays % n_cols
         dx, dy, dz = ce[b] * ca[c], ce[b] * sa[c], se[b]
-        # Incidence and reflectivity of the surface that was hit.
-        cos_inc = -dz
-        rho = np.full(len(rays), GROUND_REFLECTIVITY)
-        o = np.flatnonzero(src != GROUND)
-        if len(o):
-            ro = r[o]
-            nx, ny, nz = surface_normals(prims, src[o], ro * dx[o], ro * dy[o], h + ro * dz[o])
-            cos_inc[o] = np.abs(nx * dx[o] + ny * dy[o] + nz * dz[o])
-            rho[o] = prims.reflectivity[src[o]]
-        seen = rho * np.sqrt(np.clip(cos_inc, 0.0, 1.0))
-        if ideal:
-            kept = np.ones(len(rays), bool)
-            intensity = np.clip(seen, 1.0 / 255.0, 1.0)
-        else:
-            r_eff = cfg.max_range * np.sqrt(np.clip(seen / REFERENCE_REFLECTIVITY, 0.0, 1.0))
-            with np.errstate(over="ignore", divide="ignore"):
-                z = (r - r_eff) / (FALLOFF_WIDTH * np.maximum(r_eff, 1e-6))
-                p_detect = (1.0 - cfg.dropout) / (1.0 + np.exp(np.minimum(z, 50.0)))
-            kept = rng.random(len(rays)) < p_detect
-            r = r + rng.normal(0.0, cfg.range_noise, len(rays))
-            intensity = np.clip(seen + rng.normal(0.0, 0.02, len(rays)), 1.0 / 255.0, 1.0)
+        cos_inc, rho = self._surfaces(prims, src, r, dx, dy, dz, ground)
+        kept, r, intensity = self.returns.apply(cfg, r, cos_inc, rho, rng, ideal, cfg.sensor.intensity_scale)
         out = np.empty((int(kept.sum()), 4), np.float32)
         rk = r[kept]
         out[:, 0] = rk * dx[kept]
@@ -203,8 +193,47 @@ class SpinningLidar:
         out[:, 2] = h + rk * dz[kept]
         out[:, 3] = intensity[kept]
         src = src[kept]
-        src = np.where(src >= 0, order[np.maximum(src, 0)], src)
-        return LidarReturn(out, src, rays[kept])
+        if len(order):  # back to the caller's primitive order
+            src = np.where(src >= 0, order[np.maximum(src, 0)], src)
+        return LidarReturn(out, src, rays[kept], b[kept])
+
+    def _ground_distances(self, ground: Ground | None, ce: np.ndarray, se: np.ndarray, ca: np.ndarray,
+                          sa: np.ndarray) -> np.ndarray:
+        """Distance to the ground along every ray (inf where it is never met), ray = beam * columns + col."""
+        if ground is None:  # the first world's plane z = 0: one distance per beam
+            with np.errstate(divide="ignore"):
+                t_ground = np.where(se < -1e-9, self.origin[2] / -se, np.inf)
+            return np.repeat(t_ground, self.columns)
+        if ground.is_flat:  # one plane: one distance per beam as well
+            with np.errstate(divide="ignore"):
+                t_ground = np.where(se < -1e-9, (self.origin[2] - ground.base) / -se, np.inf)
+            return np.repeat(np.where(t_ground > 0.0, t_ground, np.inf), self.columns)
+        dx = (ce[:, None] * ca[None, :]).ravel()
+        dy = (ce[:, None] * sa[None, :]).ravel()
+        dz = np.repeat(se, self.columns)
+        return ground.intersect(self.origin, dx, dy, dz, 1e-9)
+
+    def _surfaces(self, prims: Primitives, src: np.ndarray, r: np.ndarray, dx: np.ndarray, dy: np.ndarray,
+                  dz: np.ndarray, ground: Ground | None) -> tuple[np.ndarray, np.ndarray]:
+        """Cosine of the incidence angle and reflectivity of the surface each ray hit."""
+        h = self.origin[2]
+        cos_inc = -dz
+        if ground is None:
+            rho = np.full(len(src), GROUND_REFLECTIVITY)
+        else:
+            rho = np.empty(len(src))
+            g = np.flatnonzero(src == GROUND)
+            px, py = r[g] * dx[g], r[g] * dy[g]
+            nx, ny, nz = ground.normal(px, py)
+            cos_inc[g] = np.abs(nx * dx[g] + ny * dy[g] + nz * dz[g])
+            rho[g] = ground.reflectivity_at(px, py)
+        o = np.flatnonzero(src != GROUND)
+        if len(o):
+            ro = r[o]
+            nx, ny, nz = surface_normals(prims, src[o], ro * dx[o], ro * dy[o], h + ro * dz[o])
+            cos_inc[o] = np.abs(nx * dx[o] + ny * dy[o] + nz * dz[o])
+            rho[o] = prims.reflectivity[src[o]]
+        return cos_inc, rho
 
     def _intersect_pairs(self, prims, pid, beam, col, counts, ce, se, ca, sa) -> np.ndarray:
         """Ray distances per pair; pid is sorted by kind, so each kind is one slice of the pairs."""

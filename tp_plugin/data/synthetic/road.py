@@ -14,20 +14,17 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike
 
+from .paths import STEP, Path
+
 RoadKind = Literal["straight", "curved", "turning"]
 ROAD_KINDS: tuple[RoadKind, ...] = ("straight", "curved", "turning")
 
-STEP = 0.25  # metres between tabulated road samples
-
 
 @dataclass(frozen=True)
-class Road:
+class Road(Path):
     """A curve tabulated from s_min to s_max: positions (x, y) and heading at every STEP metres."""
 
     kind: RoadKind
-    s: np.ndarray  # (K,)
-    xy: np.ndarray  # (K, 2) world positions of the centre line
-    heading: np.ndarray  # (K,) radians, direction of increasing s
     curvature: np.ndarray  # (K,) 1/m, positive turns left
 
     @classmethod
@@ -50,27 +47,10 @@ class Road:
         xy = np.zeros((len(s), 2))
         xy[zero + 1:] = np.cumsum(steps[zero:], axis=0)
         xy[:zero] = -np.cumsum(steps[:zero][::-1], axis=0)[::-1]
-        return cls(kind, s, xy, heading, kappa)
-
-    @property
-    def s_range(self) -> tuple[float, float]:
-        return float(self.s[0]), float(self.s[-1])
-
-    def heading_at(self, s: np.ndarray) -> np.ndarray:
-        return np.interp(s, self.s, self.heading)
+        return cls(s=s, xy=xy, heading=heading, kind=kind, curvature=kappa)
 
     def curvature_at(self, s: np.ndarray) -> np.ndarray:
         return np.interp(s, self.s, self.curvature)
-
-    def to_world(self, s: ArrayLike, d: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
-        """World (x, y) of Frenet points (s, d) and the road heading there."""
-        s = np.asarray(s, dtype=np.float64)
-        d = np.asarray(d, dtype=np.float64)
-        x = np.interp(s, self.s, self.xy[:, 0])
-        y = np.interp(s, self.s, self.xy[:, 1])
-        theta = self.heading_at(s)
-        xy = np.stack([x - d * np.sin(theta), y + d * np.cos(theta)], axis=-1)
-        return xy, theta
 
 
 def make_road(kind: RoadKind, rng: np.random.Generator, s_min: float, s_max: float) -> Road:
@@ -105,25 +85,35 @@ class SpeedProfile:
     accel: float
     v_max: float = 30.0
 
-    def _bounds(self) -> tuple[float, float]:
-        """Times between which the speed is not clipped (lo <= 0 <= hi)."""
-        if self.accel == 0.0:
-            return -np.inf, np.inf
-        t_stop, t_max = -self.v0 / self.accel, (self.v_max - self.v0) / self.accel
-        return min(t_stop, t_max), max(t_stop, t_max)
-
     def speed(self, t: ArrayLike) -> np.ndarray:
         return np.clip(self.v0 + self.accel * np.asarray(t, dtype=np.float64), 0.0, self.v_max)
 
     def distance(self, t: ArrayLike) -> np.ndarray:
-        t = np.asarray(t, dtype=np.float64)
-        if self.accel == 0.0:
-            return self.v0 * t
-        lo, hi = self._bounds()
-        c = np.clip(t, lo, hi)
-        # v(tau) = v0 + a clip(tau, lo, hi), so s(t) = v0 t + a * integral_0^t clip(tau, lo, hi) dtau.
-        g = 0.5 * c * c + hi * np.maximum(t - hi, 0.0) - lo * np.maximum(lo - t, 0.0)
-        return self.v0 * t + self.accel * g
+        return travelled(np.float64(self.v0), np.float64(self.accel), np.float64(self.v_max), t)
+
+
+def travelled(v0: ArrayLike, accel: ArrayLike, v_max: ArrayLike, t: ArrayLike) -> np.ndarray:
+    """Signed distance s(t), s(0) = 0, of speeds v(tau) = v0 + a tau clipped to [0, v_max] (any t).
+
+    Elementwise over broadcast arrays (one speed profile per road user). With a = 0 the speed is the
+    constant v0, which may be negative (a road user driving its path backwards: the v1 world's
+    oncoming traffic).
+    """
+    v0, accel, v_max, t = (np.asarray(v, np.float64) for v in (v0, accel, v_max, t))
+    steady = accel == 0.0
+    a = np.where(steady, 1.0, accel)
+    t_stop, t_max = -v0 / a, (v_max - v0) / a
+    lo, hi = np.minimum(t_stop, t_max), np.maximum(t_stop, t_max)  # the speed is not clipped in between
+    c = np.clip(t, lo, hi)
+    # v(tau) = v0 + a clip(tau, lo, hi), so s(t) = v0 t + a * integral_0^t clip(tau, lo, hi) dtau.
+    g = 0.5 * c * c + hi * np.maximum(t - hi, 0.0) - lo * np.maximum(lo - t, 0.0)
+    return np.where(steady, v0 * t, v0 * t + accel * g)
+
+
+def speed_at(v0: ArrayLike, accel: ArrayLike, v_max: ArrayLike, t: ArrayLike) -> np.ndarray:
+    """The speed whose integral `travelled` is: v0 when a = 0, else clip(v0 + a t, 0, v_max)."""
+    v0, accel, v_max, t = (np.asarray(v, np.float64) for v in (v0, accel, v_max, t))
+    return np.where(accel == 0.0, v0 * np.ones_like(t), np.clip(v0 + accel * t, 0.0, v_max))
 
 
 def make_speed_profile(kind: RoadKind, rng: np.random.Generator) -> SpeedProfile:

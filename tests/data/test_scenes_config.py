@@ -95,10 +95,14 @@ def test_bad_scene_configs_fail_with_the_path_and_a_hint(scenes, words):
 def test_one_lidar_or_a_sensor_mixture():
     with pytest.raises(ConfigError, match="set sensors to"):
         DATASETS.build({"type": "synthetic", "lidar": FAST_LIDAR, "sensors": [{"preset": "vls128"}]})
-    for cfg in ({"type": "synthetic", "sensors": [], "lidar": FAST_LIDAR}, {"type": "synthetic", "lidar": FAST_LIDAR}):
+    for cfg in ({"type": "synthetic", "sensors": [], "lidar": FAST_LIDAR},
+                {"type": "synthetic", "lidar": FAST_LIDAR, "scenes": [{"type": "junction"}]}):
         ds = DATASETS.build(cfg)  # a lidar and no sensors: that LiDAR for every scene
         assert ds.config["sensors"] == [] and {ds.sensor_config(k).beams for k in range(5)} == {32}
         assert DATASETS.build(json.loads(json.dumps(ds.config))).config == ds.config
+    # a lidar with neither scenes nor sensors: a config from before scene kinds, which meant the first world
+    old = DATASETS.build({"type": "synthetic", "lidar": FAST_LIDAR})
+    assert [s["type"] for s in old.config["scenes"]] == ["corridor"] and old.config["sensors"] == []
     mixed = DATASETS.build({"type": "synthetic"})
     assert len({mixed.sensor_config(k).preset for k in range(40)}) > 1
 

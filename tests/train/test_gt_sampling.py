@@ -11,7 +11,7 @@ from registry import ConfigError
 from tp_plugin.data.grid import class_id
 from tp_plugin.data.transforms import pose_from_xy_yaw
 from tp_plugin.data.types import Boxes, Frame, Scan
-from tp_plugin.train.gt_sampling import GtSamplingConfig, ObjectBank, paste_objects, points_in_box
+from tp_plugin.train.gt_sampling import GROUND_SKIP, GtSamplingConfig, ObjectBank, paste_objects, points_in_box
 
 PED, VV, CAR = class_id("Pedestrian"), class_id("VulnerableVehicle"), class_id("Vehicle")
 REGION = ((0.0, 60.0), (-30.0, 30.0))
@@ -85,7 +85,7 @@ def test_pasted_objects_keep_range_and_height_are_static_across_scans_and_never_
         for i in new:
             world_per_scan = []
             for scan in (out.key, *out.past):
-                inside = points_in_box(scan.points, *_in_scan(out, scan, i), grow=0.01)
+                inside = points_in_box(scan.points, *_in_scan(out, scan, i), grow=0.01, z_skip=GROUND_SKIP)
                 pts = scan.points[inside].astype(np.float64)
                 world = (scan.pose @ np.c_[pts[:, :3], np.ones(len(pts))].T).T[:, :3]
                 world_per_scan.append(world[np.lexsort(world.T)])
@@ -94,7 +94,7 @@ def test_pasted_objects_keep_range_and_height_are_static_across_scans_and_never_
                 np.testing.assert_allclose(w, world_per_scan[0], atol=2e-3)
             # a turn about the sensor: the pasted points have the range and heights of a bank object's points
             key_pts = out.key.points[points_in_box(out.key.points, out.boxes.center[i], out.boxes.size[i],
-                                                   out.boxes.yaw[i], grow=0.01)].astype(np.float64)
+                                                   out.boxes.yaw[i], grow=0.01, z_skip=GROUND_SKIP)].astype(np.float64)
             sources = [o for o in bank.by_label[int(out.boxes.label[i])] if len(o.points) == len(key_pts)]
             r = np.sort(np.hypot(key_pts[:, 0], key_pts[:, 1]))
             assert any(np.allclose(r, np.sort(np.hypot(o.points[:, 0], o.points[:, 1])), atol=1e-3) and
@@ -138,3 +138,20 @@ def test_the_point_grid_finds_every_point_a_brute_force_search_finds() -> None:
         square = np.flatnonzero(np.all(np.abs(pts[:, :2].astype(np.float64) - center) <= radius, axis=1))
         assert set(square.tolist()) <= found
         assert len(found) <= 4 * len(pts) * ((2 * radius + 2 * PointGrid.CELL) / 260) ** 2 + 50  # only nearby cells
+
+
+def test_objects_go_only_into_scans_of_a_sensor_with_as_many_lasers_and_keep_the_ground_under_them() -> None:
+    rng = np.random.default_rng(3)
+    bank = _bank(rng)  # seen by a 64-laser sensor (beam = index % 64)
+    target = _frame(rng, Boxes(np.zeros((0, 3)), np.zeros((0, 3)), [], []))
+    fewer = Frame(*(Scan(s.points, s.timestamp, s.pose, s.beam % 32) for s in (target.key,)), target.past, target.boxes)
+    cfg = GtSamplingConfig(attempts=40)
+    for seed in range(6):
+        assert paste_objects(fewer, bank, cfg, np.random.default_rng(seed), *REGION) is fewer
+    out = next(o for seed in range(20) if len((o := paste_objects(target, bank, cfg, np.random.default_rng(seed),
+                                                                   *REGION)).boxes))
+    for m in range(len(out.boxes)):
+        ground = points_in_box(out.key.points, out.boxes.center[m], out.boxes.size[m], out.boxes.yaw[m]) & \
+            (np.abs(out.key.points[:, 2]) < 0.05)
+        area = out.boxes.size[m, 0] * out.boxes.size[m, 1]
+        assert ground.sum() >= int(area / 0.49) - 2  # the 0.7 m ground grid under the footprint is still there

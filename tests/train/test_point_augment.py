@@ -92,3 +92,20 @@ def test_config_is_validated() -> None:
         PointAugmentConfig(beam_factors=(1, 2))
     with pytest.raises((ConfigError, ValueError)):
         PointAugmentConfig(max_dropout=1.0)
+
+
+def test_a_box_whose_every_point_is_gone_becomes_ignore() -> None:
+    from tp_plugin.train.point_augment import emptied_boxes_ignored
+
+    rng = np.random.default_rng(6)
+    on_odd = np.c_[rng.uniform(9.0, 11.0, (30, 2)), rng.uniform(0.3, 1.5, 30), np.ones(30)]  # seen by odd beams
+    on_all = np.c_[rng.uniform(29.0, 31.0, (30, 2)), rng.uniform(0.3, 1.5, 30), np.ones(30)]
+    points = np.concatenate([on_odd, on_all]).astype(np.float32)
+    beam = np.r_[np.full(30, 7), np.arange(30) % 4]
+    boxes = Boxes([[10.0, 10.0, 0.9], [30.0, 30.0, 0.9], [50.0, 0.0, 0.9]], [[2.5, 2.5, 1.8]] * 3, [0.0, 0.3, 0.0],
+                  [0, 0, 2], ignore=[False, False, True])
+    before = Frame(Scan(points, 0.0, np.eye(4), beam), [], boxes, "f")
+    after = Frame(augment_scan_points(before.key, PointDraw(factor=2, offset=0), rng), [], boxes, "f")
+    assert emptied_boxes_ignored(before, after).ignore.tolist() == [True, False, True]
+    out = augment_points(before, PointAugmentConfig(max_dropout=0.0), rng)
+    assert out is before and out.boxes.ignore.tolist() == [False, False, True]

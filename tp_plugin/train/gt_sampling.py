@@ -4,7 +4,8 @@ The bank holds objects of the training split with the points their keyframe scan
 points inside the box, above its ground contact), in the ego frame of that keyframe. Pasting one turns
 it about the sensor's vertical axis to a new azimuth at the same range: a spinning LiDAR's rays are
 symmetric in azimuth, so the pasted points are what the sensor would see of the object there (the
-density, the self-occlusion and the beam pattern at that range are kept). The object is placed static
+density, the self-occlusion and the beam pattern at that range are kept, so objects are pasted only into
+scans of a sensor with as many lasers as the one that saw them). The object is placed static
 in the world: every scan of the sample (key and past) gets the same object at the same world position,
 moved into that scan's ego frame with the sample's poses, so the scans of a sequence agree.
 
@@ -61,6 +62,7 @@ class BankObject:
     yaw: float
     points: np.ndarray  # (K, C) float32, ego frame of its keyframe
     beam: np.ndarray | None  # (K,) int16
+    beams: int = 0  # lasers of the sensor that saw it (0: not known); pasted only into scans of as many
 
 
 def points_in_box(points: np.ndarray, center: np.ndarray, size: np.ndarray, yaw: float,
@@ -98,7 +100,7 @@ class PointGrid:
         return np.concatenate(parts) if parts else np.zeros(0, np.int64)
 
 
-def _inside_near(grid: PointGrid, points: np.ndarray, center: np.ndarray, size: np.ndarray, yaw: float,
+def inside_near(grid: PointGrid, points: np.ndarray, center: np.ndarray, size: np.ndarray, yaw: float,
                  grow: float = 0.0, z_skip: float = 0.0) -> np.ndarray:
     """Indices of the points inside the box (points_in_box), looked up through `grid`."""
     near = grid.near(center, 0.5 * float(np.hypot(size[0], size[1])) + grow)
@@ -126,14 +128,20 @@ class ObjectBank:
         found: list[BankObject] = []
         for frame in frames:
             b, pts = frame.boxes, frame.key.points
+            beams = beam_count(frame.key)
             for m in np.flatnonzero(np.isin(b.label, list(labels)) & ~b.ignore):
                 inside = np.flatnonzero(points_in_box(pts, b.center[m], b.size[m], float(b.yaw[m]),
                                                       grow=0.05, z_skip=GROUND_SKIP))
                 if len(inside) >= cfg.min_points:
                     beam = None if frame.key.beam is None else frame.key.beam[inside].copy()
                     found.append(BankObject(int(b.label[m]), b.center[m].copy(), b.size[m].copy(), float(b.yaw[m]),
-                                            pts[inside].copy(), beam))
+                                            pts[inside].copy(), beam, beams))
         return cls(found)
+
+
+def beam_count(scan: Scan) -> int:
+    """The lasers of the sensor that made `scan` (its highest beam index + 1), 0 when it does not say."""
+    return 0 if scan.beam is None or not len(scan.beam) else int(scan.beam.max()) + 1
 
 
 def _turn(xy: np.ndarray, angle: float) -> np.ndarray:
@@ -149,8 +157,10 @@ def paste_objects(frame: Frame, bank: ObjectBank, cfg: GtSamplingConfig, rng: np
     taken = [(b.center[m, :2], 0.5 * float(np.hypot(*b.size[m, :2]))) for m in range(len(b))]
     key_pts = frame.key.points
     key_grid = PointGrid(key_pts)
+    beams = beam_count(frame.key)
     for name, most in cfg.classes.items():
-        pool = bank.by_label.get(class_id(name), [])
+        # objects seen by a sensor of as many lasers: the same density and beam pattern at that range
+        pool = [o for o in bank.by_label.get(class_id(name), []) if o.beams == beams]
         for _ in range(int(rng.integers(0, most + 1)) if pool else 0):
             obj = pool[int(rng.integers(len(pool)))]
             radius = 0.5 * float(np.hypot(*obj.size[:2]))
@@ -163,11 +173,11 @@ def paste_objects(frame: Frame, bank: ObjectBank, cfg: GtSamplingConfig, rng: np
                     continue
                 center = np.array([xy[0], xy[1], obj.center[2]])
                 yaw = float(np.angle(np.exp(1j * (obj.yaw + angle))))
-                if len(_inside_near(key_grid, key_pts, center, obj.size, yaw, grow=cfg.clearance, z_skip=0.25)):
+                if len(inside_near(key_grid, key_pts, center, obj.size, yaw, grow=cfg.clearance, z_skip=0.25)):
                     continue
                 moved = obj.points.copy()
                 moved[:, :2] = _turn(obj.points[:, :2].astype(np.float64), angle)
-                placed.append(BankObject(obj.label, center, obj.size, yaw, moved, obj.beam))
+                placed.append(BankObject(obj.label, center, obj.size, yaw, moved, obj.beam, obj.beams))
                 taken.append((xy, radius))
                 break
     if not placed:
@@ -191,7 +201,9 @@ def _paste_into(scan: Scan, key_pose: np.ndarray, placed: list[BankObject]) -> S
     grid = PointGrid(scan.points)
     for obj in placed:
         center = to_scan[:3, :3] @ obj.center + to_scan[:3, 3]
-        keep[_inside_near(grid, scan.points, center, obj.size, obj.yaw + yaw_shift, grow=0.05)] = False
+        # the object's own points start GROUND_SKIP above its bottom: the ground under it stays
+        keep[inside_near(grid, scan.points, center, obj.size, obj.yaw + yaw_shift, grow=0.05,
+                          z_skip=GROUND_SKIP)] = False
         parts.append(transform_points(obj.points, to_scan))
         beams.append(obj.beam)
     parts[0] = scan.points[keep]

@@ -9,6 +9,9 @@ subsampled sees every scan through the same sparser sensor.
   world's render cache keeps it); a scan without beam indices is left as it is.
 - **Point dropout** removes a drawn fraction in [0, max_fraction] of the points of each scan, each
   point independently (the sensor's returns are independent given the geometry).
+
+A box whose points are all gone from every scan becomes `ignore`, as the dataset marks an object that no
+scan shows.
 """
 
 from __future__ import annotations
@@ -19,7 +22,10 @@ import numpy as np
 from pydantic import Field, field_validator
 
 from registry import ConfigModel
-from tp_plugin.data.types import Frame, Scan
+from tp_plugin.data.transforms import relative_transform
+from tp_plugin.data.types import Boxes, Frame, Scan
+
+from .gt_sampling import PointGrid, beam_count, inside_near
 
 
 class PointAugmentConfig(ConfigModel):
@@ -78,10 +84,37 @@ def augment_scan_points(scan: Scan, draw: PointDraw, rng: np.random.Generator) -
 
 def augment_points(frame: Frame, cfg: PointAugmentConfig, rng: np.random.Generator) -> Frame:
     """Every scan of `frame` through one draw of beam subsampling and dropout (a new Frame; boxes copied)."""
-    beam = frame.key.beam
-    draw = sample_points_draw(cfg, rng, None if beam is None or not len(beam) else int(beam.max()) + 1)
+    beams = beam_count(frame.key)
+    draw = sample_points_draw(cfg, rng, beams or None)
     if draw.factor == 1 and draw.dropout == 0:
         return frame
-    return Frame(key=augment_scan_points(frame.key, draw, rng),
-                 past=[augment_scan_points(s, draw, rng) for s in frame.past],
-                 boxes=frame.boxes, frame_id=frame.frame_id)
+    out = Frame(key=augment_scan_points(frame.key, draw, rng),
+                past=[augment_scan_points(s, draw, rng) for s in frame.past],
+                boxes=frame.boxes, frame_id=frame.frame_id)
+    out.boxes = emptied_boxes_ignored(frame, out)
+    return out
+
+
+def emptied_boxes_ignored(before: Frame, after: Frame) -> Boxes:
+    """`after`'s boxes, with those ignored that had points in `before`'s keyframe and have none left in any
+    scan of `after` (the dataset's rule: an object no scan shows is not a positive). Past scans are searched
+    with the box held static in the world (a moving object's past points may then be missed: it stays a
+    positive only if its keyframe or a static view of it keeps a point)."""
+    b = after.boxes
+    grids = [PointGrid(s.points) for s in (after.key, *after.past)]
+    key_grid = PointGrid(before.key.points)
+    ignore = b.ignore.copy()
+    for m in np.flatnonzero(~b.ignore):
+        if not len(inside_near(key_grid, before.key.points, b.center[m], b.size[m], float(b.yaw[m]))):
+            continue  # its positivity came from the past scans alone: left as it is
+        for grid, scan in zip(grids, (after.key, *after.past), strict=True):
+            t = relative_transform(scan.pose, after.key.pose)
+            center = t[:3, :3] @ b.center[m] + t[:3, 3]
+            yaw = float(b.yaw[m] + np.arctan2(t[1, 0], t[0, 0]))
+            if len(inside_near(grid, scan.points, center, b.size[m], yaw)):
+                break
+        else:
+            ignore[m] = True
+    if not (ignore != b.ignore).any():
+        return b
+    return Boxes(b.center, b.size, b.yaw, b.label, ignore, b.track_id, b.score)

@@ -209,8 +209,12 @@ class SyntheticConfig(ConfigModel):
     @model_validator(mode="before")
     @classmethod
     def _one_lidar(cls, data: Any) -> Any:
-        """A config that names its `lidar` and no `sensors` means that LiDAR for every scene."""
+        """A config that names its `lidar` and no `sensors` means that LiDAR for every scene. One that names
+        neither `scenes` nor `sensors` but a `lidar` is a config written before scene kinds existed (a saved
+        run, a user's file): it meant the first world, so it keeps meaning it (the corridor kind)."""
         if isinstance(data, dict) and "lidar" in data and "sensors" not in data:
+            if "scenes" not in data:
+                return {**data, "sensors": (), "scenes": V1_WORLD["scenes"]}
             return {**data, "sensors": ()}
         return data
 

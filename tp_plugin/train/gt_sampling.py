@@ -128,10 +128,14 @@ class ObjectBank:
         found: list[BankObject] = []
         for frame in frames:
             b, pts = frame.boxes, frame.key.points
+            wanted = np.flatnonzero(np.isin(b.label, list(labels)) & ~b.ignore)
+            if not len(wanted):
+                continue
             beams = beam_count(frame.key)
-            for m in np.flatnonzero(np.isin(b.label, list(labels)) & ~b.ignore):
-                inside = np.flatnonzero(points_in_box(pts, b.center[m], b.size[m], float(b.yaw[m]),
-                                                      grow=0.05, z_skip=GROUND_SKIP))
+            grid = PointGrid(pts)
+            for m in wanted:
+                inside = np.sort(inside_near(grid, pts, b.center[m], b.size[m], float(b.yaw[m]),
+                                             grow=0.05, z_skip=GROUND_SKIP))  # in scan order, as a full pass
                 if len(inside) >= cfg.min_points:
                     beam = None if frame.key.beam is None else frame.key.beam[inside].copy()
                     found.append(BankObject(int(b.label[m]), b.center[m].copy(), b.size[m].copy(), float(b.yaw[m]),
@@ -156,7 +160,7 @@ def paste_objects(frame: Frame, bank: ObjectBank, cfg: GtSamplingConfig, rng: np
     b = frame.boxes
     taken = [(b.center[m, :2], 0.5 * float(np.hypot(*b.size[m, :2]))) for m in range(len(b))]
     key_pts = frame.key.points
-    key_grid = PointGrid(key_pts)
+    key_grid: PointGrid | None = None  # built when the first placement gets as far as the occupancy check
     beams = beam_count(frame.key)
     for name, most in cfg.classes.items():
         # objects seen by a sensor of as many lasers: the same density and beam pattern at that range
@@ -173,6 +177,7 @@ def paste_objects(frame: Frame, bank: ObjectBank, cfg: GtSamplingConfig, rng: np
                     continue
                 center = np.array([xy[0], xy[1], obj.center[2]])
                 yaw = float(np.angle(np.exp(1j * (obj.yaw + angle))))
+                key_grid = key_grid or PointGrid(key_pts)
                 if len(inside_near(key_grid, key_pts, center, obj.size, yaw, grow=cfg.clearance, z_skip=0.25)):
                     continue
                 moved = obj.points.copy()

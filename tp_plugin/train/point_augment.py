@@ -101,13 +101,15 @@ def emptied_boxes_ignored(before: Frame, after: Frame) -> Boxes:
     with the box held static in the world (a moving object's past points may then be missed: it stays a
     positive only if its keyframe or a static view of it keeps a point)."""
     b = after.boxes
-    grids = [PointGrid(s.points) for s in (after.key, *after.past)]
+    scans = (after.key, *after.past)
+    grids: list[PointGrid | None] = [None] * len(scans)  # built for a scan only when a box is looked up in it
     key_grid = PointGrid(before.key.points)
     ignore = b.ignore.copy()
     for m in np.flatnonzero(~b.ignore):
         if not len(inside_near(key_grid, before.key.points, b.center[m], b.size[m], float(b.yaw[m]))):
             continue  # its positivity came from the past scans alone: left as it is
-        for grid, scan in zip(grids, (after.key, *after.past), strict=True):
+        for k, scan in enumerate(scans):
+            grid = grids[k] = grids[k] or PointGrid(scan.points)
             t = relative_transform(scan.pose, after.key.pose)
             center = t[:3, :3] @ b.center[m] + t[:3, 3]
             yaw = float(b.yaw[m] + np.arctan2(t[1, 0], t[0, 0]))

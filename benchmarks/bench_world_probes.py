@@ -103,9 +103,9 @@ class Model:
 
 def region_boxes(boxes: Any, grid: Any) -> Any:
     """The boxes centred in the grid's x/y region (the dataset's annotation rule, upper bounds open)."""
-    cx, cy = boxes.center[:, 0], boxes.center[:, 1]
-    return boxes.select((cx >= grid.x_range[0]) & (cx < grid.x_range[1]) &
-                        (cy >= grid.y_range[0]) & (cy < grid.y_range[1]))
+    from tp_plugin.data.types import centred_in
+
+    return boxes.select(centred_in(boxes.center, grid.x_range, grid.y_range))
 
 
 def world_config(args: argparse.Namespace, frames: int) -> dict[str, Any]:

@@ -48,6 +48,7 @@ TimePillars streams them from a reset. TimePillars trains on warm-ups of k in [1
 
 HELDOUT_SENSOR = "vlp32c"
 """The sensor preset the shipped training configs leave out: the held-out-sensor split is seen by it alone."""
+STUDY_THREADS = 1  # torch threads per training process (see train_config)
 
 FREEZE = ("encoder", "dense.backbone.blocks")
 """Frozen in every TimePillars variant (from the PointPillars weights), as the paper does."""
@@ -130,7 +131,11 @@ def timepillars_model(v: Variant) -> dict[str, Any]:
 def train_config(v: Variant, seed: int, root: Path) -> dict[str, Any]:
     """The full `tp train` config of one variant and seed."""
     cfg = base_config(v.model)
-    cfg.update(steps=v.steps, max_minutes=v.max_minutes, seed=seed)
+    # one torch thread: alone, a step is faster with 2 (docs/benchmarks.md, "Training step: the first world
+    # against the second"), but a run shares these 2 cores with its own DataLoader worker (about 0.1 s of a
+    # core per sample), which preempts torch's threads: the PointPillars v2 run went from 1.6-1.8 s a step
+    # with 2 threads to 0.9 s with 1 (the worker's point transforms also moved off the BLAS threads)
+    cfg.update(steps=v.steps, max_minutes=v.max_minutes, seed=seed, threads=STUDY_THREADS)
     if v.model == "timepillars":
         cfg["model"] = timepillars_model(v)
         pp = root / BY_NAME["pointpillars"].run_name(seed) / "best.safetensors"
@@ -333,7 +338,7 @@ def shipped_entry(name: str, variant: str, model: str, summary: str, root: Path,
                 metrics=metrics,
                 evaluation={"split": "test", "frames": test["frames"], "past_scans": test["past_scans"],
                             "score_floor": test["score_floor"], "world_seed": test["world_seed"],
-                            "command": f"{command} (writes runs/study/{variant}/test.json)",
+                            "command": f"{command} (writes runs/{root.name}/{variant}/test.json)",
                             "training": result["training"]})
 
 

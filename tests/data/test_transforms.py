@@ -21,6 +21,19 @@ def test_relative_transform_moves_static_world_points_between_frames():
     np.testing.assert_array_equal(moved[:, 3], pts[:, 3])  # extra columns kept
 
 
+def test_transform_points_applies_any_affine_matrix_like_the_homogeneous_product():
+    rng = np.random.default_rng(1)
+    t = np.eye(4)
+    t[:3, :] = rng.normal(size=(3, 4))  # a full 3x3 block (rotation, scale and shear) and a shift
+    pts = np.c_[rng.uniform(-80, 80, size=(500, 3)), rng.uniform(0, 1, size=(500, 2))].astype(np.float32)
+    expected = (t @ np.c_[pts[:, :3].astype(np.float64), np.ones(len(pts))].T).T[:, :3]
+    moved = transform_points(pts, t)
+    assert moved.dtype == np.float32 and moved.shape == pts.shape
+    np.testing.assert_allclose(moved[:, :3], expected, rtol=1e-6, atol=1e-4)
+    np.testing.assert_array_equal(moved[:, 3:], pts[:, 3:])
+    assert transform_points(pts[:0], t).shape == (0, 5)
+
+
 def test_reduce_to_2d_picks_rotation_and_translation():
     t = relative_transform(pose_from_xy_yaw(1.0, 2.0, 0.2), pose_from_xy_yaw(0.0, 0.0, 0.0))
     r = reduce_to_2d(t)

@@ -44,6 +44,9 @@ def test_every_variant_is_a_valid_train_config(study, tmp_path):
 
 def test_pointpillars_is_the_shipped_config(study, tmp_path):
     shipped = json.loads(resolve_config_path("pointpillars-lite-120m").read_text())
+    assert shipped.get("threads") is None  # the shipped config leaves torch's threads to the machine
+    # the study pins the thread count of its machine, a run-time setting that changes nothing learnt
+    shipped["threads"] = study.STUDY_THREADS
     assert resolved(study, "pointpillars", tmp_path) == train_config_dict(validate_train_config(shipped))
 
 

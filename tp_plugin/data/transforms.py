@@ -27,8 +27,11 @@ def transform_points(points: np.ndarray, transform: np.ndarray) -> np.ndarray:
     """Apply a 4x4 transform to the xyz columns of (N, D) points; other columns are kept."""
     out = np.array(points, dtype=np.float32, copy=True)
     t = np.asarray(transform, dtype=np.float64)
-    xyz = out[:, :3].astype(np.float64) @ t[:3, :3].T + t[:3, 3]
-    out[:, :3] = xyz.astype(np.float32)
+    xyz = out[:, :3].astype(np.float64)
+    # one column at a time rather than `xyz @ R.T`: an (N, 3) x (3, 3) product goes to the BLAS, whose threads
+    # fight the trainer's torch threads from inside a DataLoader worker (7x slower on 2 busy cores)
+    for i in range(3):
+        out[:, i] = xyz[:, 0] * t[i, 0] + xyz[:, 1] * t[i, 1] + xyz[:, 2] * t[i, 2] + t[i, 3]
     return out
 
 

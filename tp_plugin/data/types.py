@@ -13,7 +13,8 @@ from numpy.typing import ArrayLike
 
 from .grid import CLASS_NAMES, BevGrid, class_id
 
-__all__ = ["CLASS_NAMES", "BevGrid", "Boxes", "Frame", "FrameError", "Scan", "Sequence", "class_id", "dataset_index"]
+__all__ = ["CLASS_NAMES", "BevGrid", "Boxes", "Frame", "FrameError", "Scan", "Sequence", "centred_in", "class_id",
+           "dataset_index"]
 
 class FrameError(ValueError):
     """One frame of a dataset cannot be read: `frame_id` names it, `path` the file at fault (if one is)."""
@@ -33,6 +34,13 @@ def dataset_index(index: int, length: int) -> int:
     if not 0 <= i < length:
         raise IndexError(f"index {index} is out of range: the dataset has {length} frames")
     return i
+
+
+def centred_in(center: np.ndarray, x_range: tuple[float, float], y_range: tuple[float, float]) -> np.ndarray:
+    """Whether each (N, >= 2) centre lies in the region x in [x0, x1), y in [y0, y1): the annotation rule of
+    every dataset and grid here (upper bounds open, so adjacent regions never share a box)."""
+    cx, cy = center[:, 0], center[:, 1]
+    return (cx >= x_range[0]) & (cx < x_range[1]) & (cy >= y_range[0]) & (cy < y_range[1])
 
 
 @dataclass

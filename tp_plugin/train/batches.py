@@ -24,12 +24,13 @@ pillar grid are kept, the rule the dataset annotates and the evaluation scores b
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import replace
 from typing import Any, NamedTuple
 
 import numpy as np
 import torch
 
-from tp_plugin.data.types import Boxes, Frame
+from tp_plugin.data.types import Boxes, Frame, centred_in
 from tp_plugin.eval.support import box_support
 from tp_plugin.models.protocol import ModelInputs
 
@@ -101,19 +102,14 @@ def sparse_boxes_ignored(frame: Frame, counts: np.ndarray | None, min_points: in
     ignore = b.ignore | (total < min_points)
     if (ignore == b.ignore).all():
         return frame
-    boxes = Boxes(b.center, b.size, b.yaw, b.label, ignore, b.track_id, b.score)
-    return Frame(key=frame.key, past=frame.past, boxes=boxes, frame_id=frame.frame_id)
+    return replace(frame, boxes=Boxes(b.center, b.size, b.yaw, b.label, ignore, b.track_id, b.score))
 
 
 def in_region(frame: Frame, region: tuple[tuple[float, float], tuple[float, float]]) -> Frame:
     """`frame` with only the boxes whose centre lies in x_range x y_range (half-open, like the dataset's
     annotated region); the same Frame when all of them do."""
-    (x0, x1), (y0, y1) = region
-    cx, cy = frame.boxes.center[:, 0], frame.boxes.center[:, 1]
-    keep = (cx >= x0) & (cx < x1) & (cy >= y0) & (cy < y1)
-    if keep.all():
-        return frame
-    return Frame(key=frame.key, past=frame.past, boxes=frame.boxes.select(keep), frame_id=frame.frame_id)
+    keep = centred_in(frame.boxes.center, *region)
+    return frame if keep.all() else replace(frame, boxes=frame.boxes.select(keep))
 
 
 class Collator:

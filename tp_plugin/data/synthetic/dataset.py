@@ -24,7 +24,7 @@ import numpy as np
 from registry import to_dict
 from tp_plugin.registries import DATASETS
 
-from ..types import Boxes, Frame, Scan, Sequence, dataset_index
+from ..types import Boxes, Frame, Scan, Sequence, centred_in, dataset_index
 from .config import PRESETS, SPLIT_OFFSETS, LidarConfig, SyntheticConfig
 from .lidar import SpinningLidar
 from .scene import Scene
@@ -140,9 +140,7 @@ class SyntheticDataset:
 
     def in_region(self, center: np.ndarray) -> np.ndarray:
         """Whether each (N, >= 2) centre lies in the annotated region: x in [x0, x1) and y in [y0, y1)."""
-        s = self.settings
-        cx, cy = center[:, 0], center[:, 1]
-        return (cx >= s.x_range[0]) & (cx < s.x_range[1]) & (cy >= s.y_range[0]) & (cy < s.y_range[1])
+        return centred_in(center, self.settings.x_range, self.settings.y_range)
 
     def render(self, index: int) -> RenderedFrame:
         """Frame `index` with the per-scan point count of every annotated object."""

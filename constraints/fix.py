@@ -64,7 +64,8 @@ def fix(
 
     The lint options (`target` ... `fold`) are those of `constraints.lint`, used for the lint before
     and after. `seed` draws the parity inputs; an output matches when its max abs error is at most
-    `tolerance` times max(1e-12, max |original output|). Without `output` nothing is written and
+    `tolerance` times max(1e-12, max |original output|), or within the original graph's own float32
+    noise (constraints/parity.py has the rule). Without `output` nothing is written and
     `FixResult.fixed` holds the fixed model (when every check passed).
     """
     from constraints.lint import lint
@@ -94,9 +95,7 @@ def fix(
         except Exception as exc:
             failure = f"onnxruntime cannot run the fixed graph: {type(exc).__name__}: {_one_line(exc)}"
     if parity is not None and not parity.ok:
-        failure = "parity check failed: " + "; ".join(
-            f"output '{o.name}' max abs error {o.max_abs_error:.3g} of scale {o.scale:.3g} (relative "
-            f"{o.relative_error:.2g} > {tolerance:g})" for o in parity.outputs if not o.ok)
+        failure = parity.failure()
     result = FixResult(model=before.model, target=before.target, rewrites=tuple(rewrites), refusals=tuple(refusals),
                        cleanup=cleanup, parity=parity, before=before, after=None,
                        failure=failure)

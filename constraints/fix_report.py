@@ -118,9 +118,8 @@ def parity_line(parity: Parity) -> str:
     count = len(parity.outputs)
     head = (f"parity: {count} output(s) match on onnxruntime (seed {parity.seed})" if parity.ok
             else f"parity: FAILED on onnxruntime (seed {parity.seed})")
-    sign = "<=" if worst.ok else ">"
-    return (f"{head}: worst '{worst.name}' max abs error {worst.max_abs_error:.3g} of scale {worst.scale:.3g} "
-            f"(relative {worst.relative_error:.2g} {sign} {parity.tolerance:g})")
+    text = worst.describe(parity.tolerance)
+    return f"{head}: worst {text}" if not worst.reason else f"{head}: {text}"
 
 
 def side_line(label: str, report: Report) -> str:

@@ -19,9 +19,11 @@ does what the builder does, then hands the rules the index of the resulting grap
   only confirms the first).
 
 **Evaluator.** Each node runs alone in onnx's reference evaluator (`onnx.reference.ReferenceEvaluator`
-on the single NodeProto, at the model's opsets). It is ONNX's executable specification of every
-default-domain op at every opset version, so the values follow the spec (integer Div, Slice clamping,
-Squeeze axes as an attribute or an input) without a second implementation here; it comes with onnx
+on a one-node ModelProto that carries the model's own `opset_import` and `ir_version`: a bare
+NodeProto would run at the newest opset, where Unsqueeze-11's `axes` attribute or Clip-6's `min`/`max`
+attributes are invalid). It is ONNX's executable specification of every default-domain op at every
+opset version, so the values follow the spec (integer Div, Slice clamping, Squeeze axes as an
+attribute or an input, at the version the model imports) without a second implementation here; it comes with onnx
 (onnxruntime would cost a 0.2-0.9 s import and a session per node, and does its own folding); and
 one node at a time lets every node be bounded before it runs. A single node costs well under a
 millisecond. Shape and Size are computed here from the static shape: their input is a run-time
@@ -96,7 +98,7 @@ def fold_constants(index: GraphIndex, model: ModelProto, keep: Callable[[NodePro
 
     `keep(node)` true leaves a node unevaluated (lint passes the ops the target's parser cannot import).
     """
-    folder = _Folder(index, keep)
+    folder = _Folder(index, keep, model.ir_version)
     passes = 0
     while passes < max(1, max_passes):
         passes += 1
@@ -108,10 +110,10 @@ def fold_constants(index: GraphIndex, model: ModelProto, keep: Callable[[NodePro
 class _Folder:
     """The state of one folding run: known types, constant values and each node's outcome."""
 
-    def __init__(self, index: GraphIndex, keep: Callable[[NodeProto], bool] | None) -> None:
+    def __init__(self, index: GraphIndex, keep: Callable[[NodeProto], bool] | None, ir_version: int) -> None:
         from onnx import helper
 
-        self.index, self.keep = index, keep
+        self.index, self.keep, self.ir_version = index, keep, ir_version
         self.types: dict[str, TensorInfo] = dict(index.info)
         self.values: dict[str, np.ndarray] = {}
         self.protos: dict[str, TensorProto] = {}
@@ -215,7 +217,7 @@ class _Folder:
             return "failed"
         if any(_count(info) > SMALL_CONSTANT for info in expected.values()):
             return "large"
-        results = _evaluate(node, feeds, self.opsets)
+        results = _evaluate(node, feeds, self.opset_ids, self.ir_version)
         return "failed" if results is None else self.accept(i, results, expected)
 
     def expected(self, i: int) -> dict[str, TensorInfo] | None:
@@ -413,15 +415,21 @@ def _in_default_domain(node: NodeProto) -> NodeProto:
     return copy
 
 
-def _evaluate(node: NodeProto, feeds: dict[str, Any], opsets: dict[str, int]) -> list[Any] | None:
-    """Run one node in onnx's reference evaluator; None when it cannot."""
+def _evaluate(node: NodeProto, feeds: dict[str, Any], opset_ids: list[OperatorSetIdProto],
+              ir_version: int) -> list[Any] | None:
+    """Run one node in onnx's reference evaluator, inside a one-node model at the model's opsets and IR
+    version (so each op runs at the version the model imports); None when it cannot."""
     import numpy as np
+    from onnx import ValueInfoProto, helper
     from onnx.reference import ReferenceEvaluator
 
     try:
+        graph = helper.make_graph([_in_default_domain(node)], "fold", [ValueInfoProto(name=t) for t in feeds],
+                                  [ValueInfoProto(name=t) for t in node.output if t])
+        model = helper.make_model(graph, opset_imports=opset_ids)
+        model.ir_version = ir_version
         with warnings.catch_warnings(), np.errstate(all="ignore"):
             warnings.simplefilter("ignore")
-            evaluator = ReferenceEvaluator(_in_default_domain(node), opsets=opsets)
-            return list(evaluator.run(None, feeds))
+            return list(ReferenceEvaluator(model).run(None, feeds))
     except Exception:  # an op the evaluator lacks, or invalid attributes: the node stays as it is
         return None

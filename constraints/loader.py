@@ -227,8 +227,10 @@ def set_input_shapes(loaded: LoadedModel, shapes: Mapping[str, Sequence[int]]) -
     """Fix every dim of the named graph inputs; returns the shapes set, by input name.
 
     Runs before the checker and shape inference, so they and everything after see the static
-    shapes. A name that is not a graph input (with the close match), a rank that differs, a value
-    that differs from a static dim, one symbolic dim given two values, or a shape that is not a
+    shapes. Any dim but a static size may be set: no value, a named or anonymous ('?', `_anonymous`)
+    dim_param, a negative dim_value (Paddle2ONNX's -1; those of outputs and value_info become unknown).
+    A name that is not a graph input (with the close match), a rank that differs, a value that differs
+    from a static dim (dim_value >= 0), one named dim given two values, or a shape that is not a
     sequence of positive ints raises ModelInputError with every problem in one line. The caller's
     ModelProto is never mutated (it is copied first).
     """
@@ -261,10 +263,10 @@ def set_input_shapes(loaded: LoadedModel, shapes: Mapping[str, Sequence[int]]) -
             continue
         for axis, (dim, value) in enumerate(zip(dims, shape, strict=True)):
             kind = dim.WhichOneof("value")
-            if kind == "dim_value" and dim.dim_value != value:
+            if kind == "dim_value" and dim.dim_value >= 0 and dim.dim_value != value:
                 problems.append(f"input shape {name}:{_dims(shape)}: dim {axis} of graph input {name!r} {current} "
                                 f"is static {dim.dim_value}, not {value}")
-            elif kind == "dim_param":
+            elif kind == "dim_param" and not _anonymous(dim.dim_param):
                 seen = symbols.setdefault(dim.dim_param, (value, f"{name!r} dim {axis}"))
                 if seen[0] != value:
                     problems.append(f"input shape {name}:{_dims(shape)}: dim {axis} of graph input {name!r} is "
@@ -283,7 +285,18 @@ def set_input_shapes(loaded: LoadedModel, shapes: Mapping[str, Sequence[int]]) -
             del tensor_shape.dim[:]
             for value in wanted[vi.name]:
                 tensor_shape.dim.add().dim_value = value
+    _unmark_negative_dims(loaded.model.graph)
     return wanted
+
+
+def _unmark_negative_dims(graph: GraphProto) -> None:
+    """Negative dim_values (Paddle2ONNX's dynamic dims) of outputs and value_info become unknown dims, so
+    shape inference derives them from the input shapes just set instead of keeping a declared -1."""
+    for vi in list(graph.output) + list(graph.value_info):
+        if vi.type.WhichOneof("value") == "tensor_type":
+            for dim in vi.type.tensor_type.shape.dim:
+                if dim.WhichOneof("value") == "dim_value" and dim.dim_value < 0:
+                    dim.ClearField("dim_value")
 
 
 def _checked_shapes(shapes: Any) -> dict[str, tuple[int, ...]]:
@@ -300,6 +313,12 @@ def _checked_shapes(shapes: Any) -> dict[str, tuple[int, ...]]:
                                   "positive ints, like 'images': (1, 3, 640, 640)")
         out[name] = tuple(int(d) for d in shape)
     return out
+
+
+def _anonymous(dim_param: str) -> bool:
+    """A dim_param naming no symbol ('?', which Paddle2ONNX writes for every unknown dim, or '-1'); only a
+    name with a letter or '_' ('N', 'batch', 'unk__3') ties the dims that carry it to one value."""
+    return not any(c.isalpha() or c == "_" for c in dim_param)
 
 
 def _dims(shape: Sequence[int]) -> str:

@@ -470,3 +470,253 @@ def test_torch_exports_reach_100_percent_dla(torch_exports, tmp_path, name, fixe
     assert not (fixed_ops | {"Identity"}) & set(_ops(out)) and result.exit_code() == 0
     assert result.parity is not None and result.parity.worst is not None
     assert result.parity.worst.relative_error <= 1e-4
+
+
+# -- the parity gate: relative error, or within the graph's own float32 noise ------------------------------
+def _ocr_like(builder: Any, offset: np.ndarray | None = None, seed: int = 0, gain: float = 1e3) -> Any:
+    """A detector-like net: 3 stages of Conv/Relu with a squeeze-excitation gate (GlobalAveragePool, 1x1 Conv,
+    HardSigmoid), a 1x1 head with a gain of 1e3, a per-pixel offset, then Sigmoid. The offset puts every logit
+    at -8 on the parity's seeded inputs, so the probability map is 3e-4 everywhere, as PP-OCR's detector is
+    on random inputs: there one rounding step of onnxruntime's Sigmoid (6e-8 absolute) is 2e-4 of the output
+    scale, and any rounding difference before the head shows at the output."""
+    rng = np.random.default_rng(seed)
+    b = builder(opset=17)
+    y, cin, c = b.input("x", [1, 3, 14, 14]), 3, 8
+    for k in range(3):
+        w = rng.standard_normal((c, cin, 3, 3)) / np.sqrt(cin * 9)
+        y = b.node("Relu", [b.node("Conv", [y, b.init(f"w{k}", w)], f"c{k}", name=f"conv{k}", pads=[1, 1, 1, 1])],
+                   f"r{k}", name=f"relu{k}")
+        pooled = b.node("GlobalAveragePool", [y], f"p{k}", name=f"gap{k}")
+        s = b.node("Conv", [pooled, b.init(f"se{k}", rng.standard_normal((c, c, 1, 1)) * 0.3)], f"s{k}",
+                   name=f"se{k}")
+        y = b.node("Mul", [y, b.node("HardSigmoid", [s], f"g{k}", name=f"gate{k}")], f"m{k}", name=f"scale{k}")
+        cin = c
+    head = b.node("Conv", [y, b.init("wh", np.full((1, c, 1, 1), gain))], "head", name="head")
+    if offset is None:  # the head's values on the gate's own inputs, to place the offset
+        from constraints.parity import seeded_inputs
+
+        probe = b.output(head).build()
+        (values,) = _outputs(probe, seeded_inputs(probe))
+        return _ocr_like(builder, -values - np.float32(8.0), seed, gain)
+    logit = b.node("Add", [head, b.init("offset", offset)], "logit", name="offset")
+    b.node("Sigmoid", [logit], "prob", name="prob")
+    return b.output("prob").build()
+
+
+def _in_float64(model: Any, expose: tuple[str, ...] = ()) -> Any:
+    """`model` with every float tensor (inputs, outputs, initializers) in float64, and the tensors `expose` as
+    more graph outputs."""
+    copy = onnx.ModelProto()
+    copy.CopyFrom(model)
+    graph = copy.graph
+    graph.output.extend(helper.make_tensor_value_info(t, onnx.TensorProto.FLOAT, None) for t in expose)
+    for vi in list(graph.input) + list(graph.output) + list(graph.value_info):
+        if vi.type.tensor_type.elem_type == onnx.TensorProto.FLOAT:
+            vi.type.tensor_type.elem_type = onnx.TensorProto.DOUBLE
+    for k, t in enumerate(graph.initializer):
+        if t.data_type == onnx.TensorProto.FLOAT:
+            graph.initializer[k].CopyFrom(onnx.numpy_helper.from_array(onnx.numpy_helper.to_array(t).astype(np.float64),
+                                                                       t.name))
+    return copy
+
+
+def _exact(model: Any, feeds: dict[str, np.ndarray], tensor: str) -> np.ndarray:
+    """`tensor` computed in float64 arithmetic (onnx's reference evaluator): rounding 2**29 times finer."""
+    from onnx.reference import ReferenceEvaluator
+
+    evaluator = ReferenceEvaluator(_in_float64(model, (tensor,)))
+    with np.errstate(all="ignore"):  # the Sigmoid after it overflows exp in float64 for large logits
+        return evaluator.run([tensor], {k: v.astype(np.float64) for k, v in feeds.items()})[0]
+
+
+def test_an_exact_rewrite_of_a_tiny_sigmoid_map_passes_within_the_noise_floor(builder, tmp_path):
+    from constraints.parity import seeded_inputs
+
+    model = _ocr_like(builder)
+    source, target = tmp_path / "det.onnx", tmp_path / "det.dla.onnx"
+    onnx.save(model, source)
+    result = fix(str(source), str(target))
+    assert result.written and not result.failure, result.failure
+    out = onnx.load(str(target))
+    for feeds in (seeded_inputs(model), _feeds(model)):  # the rewrite is exact: the same logits in float64
+        want, got = _exact(model, feeds, "logit"), _exact(out, feeds, "logit")
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-9 * float(np.abs(want).max()))
+    assert {r.op_type for r in result.rewrites} == {"GlobalAveragePool", "HardSigmoid"} and len(result.rewrites) == 6
+    assert not {"GlobalAveragePool", "HardSigmoid"} & set(_ops(out))
+    parity = result.parity
+    assert parity is not None and parity.ok
+    (prob,) = parity.outputs
+    assert prob.scale < 1e-3 and prob.max_abs_error > 0  # a tiny map; the rewrites round differently
+    assert prob.relative_error > 1e-4  # the relative criterion alone refuses this exact rewrite
+    assert prob.criterion == "noise" and prob.noise_floor is not None
+    assert 0 < prob.noise_floor <= 1e-2 * prob.scale and prob.max_abs_error <= 4 * prob.noise_floor
+    text = render_fix(result)
+    assert f"relative {prob.relative_error:.2g} > 0.0001; error <= 4 x noise floor {prob.noise_floor:.3g}" in text
+    data = json.loads(render_fix(result, "json"))["parity"]
+    assert data["outputs"][0]["criterion"] == "noise" and data["noise_factor"] == 4.0 and data["noise_cap"] == 0.01
+
+
+def test_a_pool_with_the_wrong_kernel_still_fails_and_writes_nothing(builder, tmp_path, monkeypatch, capsys):
+    model = _ocr_like(builder)
+    source, target = tmp_path / "det.onnx", tmp_path / "det.dla.onnx"
+    onnx.save(model, source)
+
+    def wrong_kernel(edit: Any, node: Any) -> Any:  # 6x6 windows every 7: the right output shape, a wrong mean
+        mid = edit.fresh(f"{node.output[0]}/half")
+        edit.declare(mid, 1, (1, 8, 2, 2))
+        nodes = (helper.make_node("AveragePool", [node.input[0]], [mid], name=edit.fresh("bad0"), kernel_shape=[6, 6],
+                                  strides=[7, 7]),
+                 helper.make_node("AveragePool", [mid], [node.output[0]], name=edit.fresh("bad1"), kernel_shape=[2, 2],
+                                  strides=[2, 2]))
+        return rewrites_module.Replacement(nodes, "AveragePool 6x6 + AveragePool 2x2")
+
+    monkeypatch.setitem(REWRITES, "GlobalAveragePool", RewriteUnit("wrong", ("GlobalAveragePool",), wrong_kernel))
+    result = fix(str(source), str(target))
+    assert not result.written and result.after is None and not target.exists()
+    (prob,) = result.parity.outputs if result.parity is not None else ()
+    assert not prob.ok and prob.noise_floor is not None and prob.max_abs_error > 4 * prob.noise_floor
+    assert result.failure.startswith("parity check failed: output 'prob' max abs error ")
+    assert main([str(source), "--fix", "-o", str(target)]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "x noise floor" in err and not target.exists()
+
+
+def _scaled_output(model: Any, factor: float) -> Any:
+    """`model` with its (only) output multiplied by `factor`: a 'fixed' graph that is wrong by factor - 1."""
+    wrong = onnx.ModelProto()
+    wrong.CopyFrom(model)
+    out = wrong.graph.output[0].name
+    for node in wrong.graph.node:
+        node.output[:] = [f"{t}/pre" if t == out else t for t in node.output]
+    wrong.graph.initializer.append(onnx.numpy_helper.from_array(np.array(factor, np.float32), "factor"))
+    wrong.graph.node.append(helper.make_node("Mul", [f"{out}/pre", "factor"], [out], name="wrong_by"))
+    return wrong
+
+
+def test_an_output_wrong_by_1e_3_fails_despite_the_noise_rule(builder):
+    from constraints.parity import compare
+
+    b = builder(opset=17)
+    w = b.init("w", np.random.default_rng(2).standard_normal((4, 3, 3, 3)))
+    y = b.node("Conv", [b.input("x", [1, 3, 14, 14]), w], "y", name="conv", pads=[1, 1, 1, 1])
+    b.node("GlobalAveragePool", [b.node("Relu", [y], "r", name="relu")], "out", name="gap")
+    model = b.output("out").build()
+    assert compare(model, model).ok
+    parity = compare(model, _scaled_output(model, 1.001))
+    (out,) = parity.outputs
+    assert not parity.ok and 0.9e-3 < out.relative_error < 1.1e-3
+    assert out.noise_floor is not None and out.max_abs_error > 4 * out.noise_floor  # measured, far below the error
+    # on the detector-like map, a head 1e-3 off moves the logits by ~10: far outside the noise too
+    det = _ocr_like(builder)
+    wrong = onnx.ModelProto()
+    wrong.CopyFrom(det)
+    head = next(t for t in wrong.graph.initializer if t.name == "wh")
+    head.CopyFrom(onnx.numpy_helper.from_array(onnx.numpy_helper.to_array(head) * np.float32(1.001), "wh"))
+    assert compare(det, det).ok and not compare(det, wrong).ok
+
+
+def test_outputs_whose_own_noise_exceeds_one_percent_cannot_pass_by_it(builder):
+    from constraints.parity import compare
+
+    b = builder(opset=17)
+    x = b.input("x", [1, 64])
+    b.node("Sin", [b.node("Mul", [x, b.init("k", 1e7)], "big", name="amplify")], "out", name="wave")  # chaotic
+    model = b.output("out").build()
+    (out,) = compare(model, _scaled_output(model, 1.001)).outputs
+    assert out.relative_error > 1e-4 and out.max_abs_error <= 4 * out.noise_floor  # would pass by the factor
+    assert out.noise_floor is not None and out.noise_floor > 1e-2 * out.scale
+    assert not out.ok and "a floor over 0.01 of the scale" in out.describe(1e-4)
+
+
+# -- maps and sequences --------------------------------------------------------------------------------------
+def _classifier(coefficients: list[float] | None = None, labels: tuple[int, ...] = (0, 1, 2)) -> Any:
+    """onnxruntime's logistic-regression test model in miniature (ai.onnx.ml LinearClassifier -> Normalizer ->
+    ZipMap: a sequence of maps), plus a sequence of tensors."""
+    coefficients = coefficients or [0.4, 1.4, -2.1, -1.0, 0.6, -1.7, 0.5, -1.4, -1.7, -1.2, 2.2, 2.4]
+    nodes = [helper.make_node("LinearClassifier", ["x"], ["label", "p"], domain="ai.onnx.ml", name="lc",
+                              classlabels_ints=list(labels), coefficients=coefficients,
+                              intercepts=[0.25, 0.58, -0.94], post_transform="LOGISTIC"),
+             helper.make_node("Normalizer", ["p"], ["pn"], domain="ai.onnx.ml", name="norm", norm="L1"),
+             helper.make_node("ZipMap", ["pn"], ["probabilities"], domain="ai.onnx.ml", name="zip",
+                              classlabels_int64s=list(labels)),
+             helper.make_node("Relu", ["x"], ["r"], name="relu"),
+             helper.make_node("SequenceConstruct", ["x", "r"], ["pair"], name="pair")]
+    seq_map = helper.make_value_info("probabilities", helper.make_sequence_type_proto(
+        helper.make_map_type_proto(onnx.TensorProto.INT64, helper.make_tensor_type_proto(onnx.TensorProto.FLOAT, []))))
+    pair = helper.make_value_info("pair", helper.make_sequence_type_proto(
+        helper.make_tensor_type_proto(onnx.TensorProto.FLOAT, [2, 4])))
+    graph = helper.make_graph(nodes, "iris", [helper.make_tensor_value_info("x", 1, [2, 4])],
+                              [helper.make_tensor_value_info("label", onnx.TensorProto.INT64, [2]), seq_map, pair])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17), helper.make_opsetid("ai.onnx.ml", 1)])
+    model.ir_version = 8
+    return model
+
+
+def test_maps_and_sequences_are_compared_by_structure_and_value(tmp_path, capsys):
+    from constraints.parity import compare, seeded_inputs
+
+    model = _classifier()
+    session = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+    _, maps, pair = session.run(None, seeded_inputs(model))
+    assert isinstance(maps, list) and isinstance(maps[0], dict) and isinstance(pair, list)  # not arrays
+    same = compare(model, model)
+    assert same.ok and [o.criterion for o in same.outputs] == ["equal", "relative", "relative"]
+    assert same.outputs[1].scale == max(max(m.values()) for m in maps)  # the float values inside the maps
+    relabelled = compare(model, _classifier(labels=(0, 1, 5)))
+    assert [o.ok for o in relabelled.outputs] == [False, False, True]
+    assert relabelled.outputs[1].reason.startswith("differs in structure")
+    nudged = compare(model, _classifier([0.4, 1.4, -2.1, -1.0, 0.6, -1.7, 0.5, -1.4, -1.7, -1.2, 2.2, 2.5]))
+    assert not nudged.outputs[1].ok and nudged.outputs[1].relative_error > 1e-4 and nudged.outputs[2].ok
+    assert "\n" not in nudged.failure() and nudged.failure().startswith("parity check failed: output 'probabilities'")
+    source, target = tmp_path / "iris.onnx", tmp_path / "iris.dla.onnx"
+    onnx.save(model, source)
+    assert main([str(source), "--fix", "-o", str(target)]) == 1  # written; the ML ops still fail the lint
+    captured = capsys.readouterr()
+    assert "internal error" not in captured.err and "Traceback" not in captured.err and target.exists()
+    assert "parity: 3 output(s) match on onnxruntime" in captured.out
+
+
+def test_a_value_the_gate_cannot_compare_is_refused_in_one_line(builder, monkeypatch):
+    import constraints.parity as parity_module
+
+    b = builder(opset=17)
+    b.node("Relu", [b.input("x", [1, 4])], "y", name="relu")
+    model = b.output("y").build()
+    real = parity_module.run
+    calls: list[int] = []
+
+    def odd(m: Any, feeds: Any, optimized: bool = False) -> dict[str, Any]:
+        calls.append(1)
+        return real(m, feeds, optimized) if len(calls) == 1 else {"y": {1, 2}}
+
+    monkeypatch.setattr(parity_module, "run", odd)
+    (out,) = parity_module.compare(model, model).outputs
+    assert not out.ok
+    assert out.reason == "is a set, which the parity gate cannot compare (onnxruntime's value of the fixed graph)"
+
+
+def test_the_rounded_evaluation_moves_run_time_tensors_by_an_ulp_and_leaves_shape_arithmetic(builder):
+    """Paddle2ONNX computes Resize sizes and Reshape targets in float (Shape -> Cast -> Mul -> Cast): moving
+    those by an ulp would change shapes, not rounding (PP-OCRv4's detector then fails to broadcast 39 by 40)."""
+    from constraints.parity import rounded_everywhere, run, seeded_inputs
+
+    b = builder(opset=17)
+    x = b.input("x", [1, 4, 6, 10])
+    y = b.node("Relu", [x], "y", name="relu")
+    half = b.node("Mul", [b.node("Cast", [b.node("Shape", [y], "s", name="shape")], "sf", name="to_float", to=1),
+                          b.init("scale", [1.0, 1.0, 0.5, 0.5])], "half_f", name="halve")
+    sizes = b.node("Cast", [b.node("Floor", [half], "half_fl", name="floor")], "sizes", name="to_int", to=7)
+    b.node("Resize", [y, "", "", sizes], "out", name="resize", mode="nearest")
+    model = b.output("out").build()
+    rounded = rounded_everywhere(model, seed=3)
+    assert rounded is not None
+    moved = {n.output[0] for n in rounded.graph.node if n.op_type == "Mul" and n.name == ""}
+    assert moved == {"y", "out"}  # the run-time tensors, not sf / half_f / half_fl
+    feeds = seeded_inputs(model)
+    want = run(model, feeds)["out"]
+    moves = []
+    for seed in range(4):  # two tensors moved up or down: by up to 4 ulps, or back where the signs cancel
+        got = run(rounded_everywhere(model, seed=seed), feeds)["out"]
+        assert got.shape == want.shape == (1, 4, 3, 5)
+        moves.append(int(np.abs(got.view(np.int32).astype(np.int64) - want.view(np.int32).astype(np.int64)).max()))
+    assert 0 < max(moves) <= 4, moves

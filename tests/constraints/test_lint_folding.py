@@ -313,9 +313,9 @@ def test_large_constants_are_never_materialised_but_the_shape_arithmetic_still_f
     evaluated: list[tuple[str, int]] = []
     real = fold_module._evaluate
 
-    def spy(node, feeds, opsets):
+    def spy(node, feeds, *context):
         evaluated.append((node.op_type, max(np.asarray(v).size for v in feeds.values())))
-        out = real(node, feeds, opsets)
+        out = real(node, feeds, *context)
         evaluated.append((node.op_type, max(np.asarray(v).size for v in out or [np.zeros(0)])))
         return out
 
@@ -417,3 +417,48 @@ def test_values_read_inside_if_branches_stay_defined():
     for value in (True, False):
         feeds = {"x": np.zeros((1, 4, 8, 8), np.float32), "flag": np.array(value)}
         np.testing.assert_array_equal(_session(result.model).run(None, feeds)[0], _session(model).run(None, feeds)[0])
+
+
+def _old_opset_view(opset: int) -> onnx.ModelProto:
+    """x.view(1, c // 2, -1, 8) at an old opset: Shape -> Gather -> Div -> Unsqueeze with an `axes` attribute
+    (Unsqueeze-11) -> Concat -> Reshape -> Relu; below opset 11 the halved channel count also passes a Clip
+    with `min`/`max` attributes (Clip-6), as the old exporters wrote size clamps."""
+    x = helper.make_tensor_value_info("x", 1, [1, 4, 8, 8])
+    nodes = [
+        helper.make_node("Shape", ["x"], ["s"], name="shape"),
+        helper.make_node("Gather", ["s", "i1"], ["c"], name="take_c", axis=0),
+        helper.make_node("Div", ["c", "two"], ["half"], name="halve"),
+    ]
+    if opset < 11:
+        nodes += [helper.make_node("Cast", ["half"], ["half_f"], name="to_float", to=1),
+                  helper.make_node("Clip", ["half_f"], ["half_c"], name="clamp", min=1.0, max=64.0),
+                  helper.make_node("Cast", ["half_c"], ["half_i"], name="to_int", to=7)]
+    nodes += [
+        helper.make_node("Unsqueeze", ["half_i" if opset < 11 else "half"], ["half1"], name="unsq", axes=[0]),
+        helper.make_node("Concat", ["one", "half1", "rest"], ["shape4"], name="cat_shape", axis=0),
+        helper.make_node("Reshape", ["x", "shape4"], ["y"], name="view"),
+        helper.make_node("Relu", ["y"], ["out"], name="relu"),
+    ]
+    inits = [_int("i1", 1), _int("two", 2), _int("one", [1]), _int("rest", [-1, 8])]
+    return _model(nodes, [x], ["out"], inits, opset=opset, ir_version=6 if opset >= 11 else 5)
+
+
+@pytest.mark.parametrize("opset", [11, 10])
+def test_nodes_fold_at_the_opset_the_model_imports(opset):
+    """Unsqueeze-11 takes `axes` as an attribute and Clip-6 `min`/`max`: invalid at the newest opset, so each
+    node is evaluated inside a model carrying the model's own opset_import and IR version."""
+    model = _old_opset_view(opset)
+    assert lint(model, fold=False).by_rule("SHP001")  # the Div stops onnx's data propagation: Reshape is dynamic
+    report = lint(model)
+    assert report.summary.folding is not None and report.summary.folding.nodes > 0, report_to_text(report)
+    assert report.summary.folding.left_unevaluated == 0
+    assert not report.by_rule("SHP001"), report_to_text(report)
+    result = folded(model)
+    left = {result.index.names[i] for i in range(len(result.index.nodes))}
+    assert left == {"view", "relu"} and result.failed == ()
+    assert result.index.value("shape4").tolist() == [1, 2, -1, 8]
+    assert result.index.tensor("out").shape == (1, 2, 16, 8)
+    feeds = _feeds(model, {"x": (1, 4, 8, 8)})
+    want, got = _session(model).run(None, feeds)[0], _session(result.model).run(None, feeds)[0]
+    assert got.shape == want.shape == (1, 2, 16, 8)
+    np.testing.assert_array_equal(got, want)

@@ -4,6 +4,7 @@ before anything runs; anything that does not fit the model is a usage error (exi
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -163,3 +164,91 @@ def test_a_real_process_gets_exit_2_and_one_line(model_path):
     ok = subprocess.run([sys.executable, "-m", "constraints", model_path, "--input-shape",
                          "images:1x4x16x16,mask:1x1x16x16"], capture_output=True, text=True, timeout=120, check=False)
     assert ok.returncode == 0, ok.stdout + ok.stderr
+
+
+# -- Paddle2ONNX's dynamic dims: dim_value -1 and anonymous '?' -------------------------------------------
+PADDLE_CLS = "/root/.cache/tp-plugin/lint-corpus/models/ppocr-v2-cls.onnx"  # benchmarks/bench_lint_corpus.py
+
+
+@pytest.fixture
+def paddle_like(builder):
+    """A classifier marked the way Paddle2ONNX marks PP-OCR's (ppocr-v2-cls.onnx: input x [-1, 3, '?', '?'],
+    output [-1, 2]): the batch a dim_value -1, H and W both dim_param '?', which name no symbol."""
+    b = builder(opset=11)
+    y = b.node("Conv", [b.input("x", [-1, 3, "?", "?"]), b.weight("w", (8, 3, 3, 3))], "y", name="conv",
+               pads=[1, 1, 1, 1], strides=[2, 2])
+    pooled = b.node("GlobalAveragePool", [b.node("Relu", [y], "r", name="relu")], "p", name="gap")
+    flat = b.node("Flatten", [pooled], "f", name="flatten", axis=1)
+    logits = b.node("Gemm", [flat, b.weight("fc", (8, 2))], "logits", name="fc")
+    b.node("Softmax", [logits], "out", name="softmax", axis=1)
+    return b.output("out").declare("out", [-1, 2]).build()
+
+
+def _inferred_output_shapes(model, shapes):
+    from constraints.loader import load_model, set_input_shapes, validate
+
+    loaded = load_model(model)
+    set_input_shapes(loaded, shapes)
+    inferred, findings = validate(loaded)
+    assert not findings and inferred is not None
+    return {vi.name: tuple(d.dim_value if d.WhichOneof("value") == "dim_value" else None
+                           for d in vi.type.tensor_type.shape.dim) for vi in inferred.graph.output}
+
+
+def test_paddle_dynamic_dims_are_settable_and_match_onnxruntime(paddle_like):
+    import numpy as np
+    import onnxruntime as ort
+
+    marks = [(d.WhichOneof("value"), d.dim_value, d.dim_param) for d in paddle_like.graph.input[0].type.tensor_type
+             .shape.dim]
+    assert marks == [("dim_value", -1, ""), ("dim_value", 3, ""), ("dim_param", 0, "?"), ("dim_param", 0, "?")]
+    assert lint(paddle_like).by_rule("SHP001")
+    shapes = {"x": (1, 3, 48, 192)}  # H != W: the two '?' are not one symbol
+    report = lint(paddle_like, input_shapes=shapes)
+    assert not report.by_rule("SHP") and not report.by_rule("MOD"), render(report, "text")
+    assert report.summary.input_shapes == shapes and report.summary.shape_inference == "ok"
+    session = ort.InferenceSession(paddle_like.SerializeToString(), providers=["CPUExecutionProvider"])
+    for shape in ((1, 3, 48, 192), (2, 3, 32, 64)):
+        (real,) = session.run(None, {"x": np.zeros(shape, np.float32)})
+        assert _inferred_output_shapes(paddle_like, {"x": shape}) == {"out": real.shape}  # not the declared -1
+    assert paddle_like.graph.output[0].type.tensor_type.shape.dim[0].dim_value == -1  # the caller's model
+
+
+@pytest.mark.parametrize(("spec", "message"), [
+    ("x:1x4x48x192", "dim 1 of graph input 'x' [-1, 3, ?, ?] is static 3, not 4"),
+    ("x:1x3x48", "input shape x:1x3x48 has rank 3; graph input 'x' has rank 4 [-1, 3, ?, ?]"),
+])
+def test_a_static_dim_of_a_paddle_input_still_conflicts(paddle_like, tmp_path, capsys, spec, message):
+    path = tmp_path / "cls.onnx"
+    onnx.save(paddle_like, path)
+    assert main([str(path), "--input-shape", spec]) == 2
+    captured = capsys.readouterr()
+    err = captured.err.strip()
+    assert captured.out == "" and "\n" not in err and err.startswith("tp-lint: error: ") and message in err, err
+
+
+def test_the_cli_lints_and_fixes_a_paddle_input(paddle_like, tmp_path, capsys):
+    path, fixed = tmp_path / "cls.onnx", tmp_path / "cls.dla.onnx"
+    onnx.save(paddle_like, path)
+    assert main([str(path), "--input-shape", "x:1x3x48x192", "--format", "json"]) == 1  # GAP, Flatten, Gemm
+    data = json.loads(capsys.readouterr().out)
+    assert data["summary"]["input_shapes"] == {"x": [1, 3, 48, 192]}
+    assert {f["node"] for f in data["findings"] if f["severity"] == "error"} == {"gap", "flatten", "softmax"}
+    assert main([str(path), "--input-shape", "x:1x3x48x192", "--fix", "-o", str(fixed)]) in (0, 1)
+    out = capsys.readouterr()
+    assert "nothing written" not in out.out and "Traceback" not in out.err, out.out + out.err
+    dims = [d.dim_value for d in onnx.load(str(fixed)).graph.input[0].type.tensor_type.shape.dim]
+    assert dims == [1, 3, 48, 192]
+    assert main([str(path), "--fix", "-o", str(tmp_path / "none.onnx")]) == 2  # -1 is not a static dim
+    err = capsys.readouterr().err
+    assert "graph input 'x' has no static shape (-1x3x?x?)" in err and err.count("\n") == 1
+
+
+@pytest.mark.skipif(not os.path.exists(PADDLE_CLS), reason="the lint corpus is not prepared")
+def test_the_real_paddle_classifier_takes_its_input_shape(capsys):
+    assert main([PADDLE_CLS, "--input-shape", "x:1x3x48x192", "--format", "json"]) == 1  # OPS001: real errors
+    captured = capsys.readouterr()
+    data = json.loads(captured.out)
+    assert captured.err == "" and data["summary"]["shape_inference"] == "ok"
+    assert not [f for f in data["findings"] if f["rule"].startswith(("SHP", "MOD"))]
+    assert data["summary"]["dla_share"] > 0.9 and data["summary"]["folding"]["nodes"] > 0

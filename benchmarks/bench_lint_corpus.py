@@ -517,11 +517,15 @@ def fix_cells(r: dict[str, Any]) -> tuple[str, str, str]:
             why = fix.get("failure") or "?"
         return f"nothing written ({counts})", "nothing written: " + why, rule_counts(r["folded"])
     after = fix["after"]
-    worst = max((o["relative_error"] for o in fix["parity"]["outputs"]), default=0.0)
+    outputs = fix["parity"]["outputs"]
+    worst = max(outputs, key=lambda o: o["relative_error"], default=None)
+    shown = "-" if worst is None else f"{worst['relative_error']:.1e}"
+    if worst is not None and worst.get("criterion") == "noise" and worst.get("noise_floor"):
+        shown += f" ({worst['max_abs_error'] / worst['noise_floor']:.1f}x noise floor)"
     cell = f"{after['verdict'].upper()} {100 * after['dla_share']:.1f}% ({counts})"
     if not fix["rewrites"] and not fix["refusals"]:
         cell = f"{after['verdict'].upper()} {100 * after['dla_share']:.1f}% (nothing to rewrite)"
-    return cell, f"{worst:.1e}", rule_counts(after)
+    return cell, shown, rule_counts(after)
 
 
 def source_row(entry: dict[str, Any]) -> str:
@@ -598,7 +602,9 @@ def section(cache_arg: str, argv: list[str], manifest: dict[str, Any], results: 
         "time of these whole processes: Python start, imports, read, checker, inference, folding, rules, JSON; "
         "*CPU s* their median user + system time, less exposed to the other load), "
         "and `--fix -o FIXED.onnx --format json` into a temporary folder. A share is the DLA share of compute "
-        "nodes (`summary.dla_share`). *parity* is the fix's max relative error on onnxruntime (seed 0); "
+        "nodes (`summary.dla_share`). *parity* is the fix's max relative error on onnxruntime (seed 0), with "
+        "the error against the original's own float32 noise floor where that criterion accepted it "
+        "(constraints/parity.py); "
         "*errors left* counts the error findings by rule in the fixed graph when --fix wrote one, else in the "
         "folded lint. The torchvision models have random weights (seed 0, BatchNorm statistics from one "
         "batch), are exported at 1x3x224x224 and opset "

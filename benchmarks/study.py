@@ -70,18 +70,26 @@ class Variant:
     start: str = "analytic"  # conv motion: "analytic" (exact warp) or "nowarp" (learned from zero)
     seeds: tuple[int, ...] = (0,)
     overrides: dict[str, Any] = field(default_factory=dict)
+    init: str | None = None  # a variant whose best weights (same seed) this one starts from, nothing frozen
 
     def run_name(self, seed: int) -> str:
         return self.name if seed == 0 else f"{self.name}-s{seed}"
 
 
 MF_STEPS = 3000  # see docs/study.md "Budget": sized to the measured step of the second world
+PP_MORE_STEPS = 12000
+"""PointPillars' second cosine, from the first one's best weights: 6,000 steps (the shipped config) left the
+second world's detector far from done (val mAP 0.19 and Vehicle AOE 1.21 rad at step 3,000; 190 boxes a frame
+on the Ouster drive at step 4,500): headings from the points alone need more samples than the first world's
+0-or-pi ones. Trained over several sessions (it resumes; its time cap only bounds one process)."""
 MAIN_TP_STEPS = 3000
 ABLATION_STEPS = 1200  # every ablation row, its own conv reference included
 
 VARIANTS: tuple[Variant, ...] = (
     # the three main models: `tp train`'s shipped lite-120m configs (PointPillars' unchanged)
-    Variant("pointpillars", "pointpillars", "PointPillars", ("3", "4"), 6000, 150),
+    Variant("pointpillars_base", "pointpillars", "PointPillars, first cosine (the shipped config)", (), 6000, 150),
+    Variant("pointpillars", "pointpillars", "PointPillars", ("3", "4"), PP_MORE_STEPS, 600,
+            init="pointpillars_base"),
     Variant("mf_pointpillars", "mf_pointpillars", "MF PointPillars (3 scans)", ("3", "4"), MF_STEPS, 150),
     Variant("timepillars_conv", "timepillars", "TimePillars, conv motion", ("3", "4"), MAIN_TP_STEPS, 150),
     # ablations at one shorter budget, in the order they run: Table 2 (aux task), Table 1 (GRU placement),
@@ -128,6 +136,14 @@ def timepillars_model(v: Variant) -> dict[str, Any]:
     return {"type": "timepillars", **cfg}
 
 
+def lineage(name: str) -> list[str]:
+    """The variants `name` starts from (its `init`; TimePillars: the main PointPillars), in training order,
+    then `name` itself."""
+    v = BY_NAME[name]
+    first = v.init or ("pointpillars" if v.model == "timepillars" else None)
+    return [*(lineage(first) if first else []), name]
+
+
 def train_config(v: Variant, seed: int, root: Path) -> dict[str, Any]:
     """The full `tp train` config of one variant and seed."""
     cfg = base_config(v.model)
@@ -136,6 +152,9 @@ def train_config(v: Variant, seed: int, root: Path) -> dict[str, Any]:
     # core per sample), which preempts torch's threads: the PointPillars v2 run went from 1.6-1.8 s a step
     # with 2 threads to 0.9 s with 1 (the worker's point transforms also moved off the BLAS threads)
     cfg.update(steps=v.steps, max_minutes=v.max_minutes, seed=seed, threads=STUDY_THREADS)
+    if v.init is not None:
+        start = root / BY_NAME[v.init].run_name(seed) / "best.safetensors"
+        cfg["transfer"] = {"init_from": str(start), "freeze": []}
     if v.model == "timepillars":
         cfg["model"] = timepillars_model(v)
         pp = root / BY_NAME["pointpillars"].run_name(seed) / "best.safetensors"
@@ -181,9 +200,10 @@ def _run_variant(v: Variant, seed: int, root: Path, progress: bool) -> dict[str,
         return json.loads(test_file.read_text())
     cfg = train_config(v, seed, root)
     if not (run_dir / "last.safetensors").is_file():
-        if v.model == "timepillars" and not Path(cfg["transfer"]["init_from"]).is_file():
-            raise SystemExit(f"[study] {v.run_name(seed)} needs {cfg['transfer']['init_from']}: "
-                             "run the pointpillars variant of that seed first")
+        start = cfg.get("transfer", {}).get("init_from")
+        if start and not Path(start).is_file():
+            first = v.init or "pointpillars"
+            raise SystemExit(f"[study] {v.run_name(seed)} needs {start}: run the {first} variant of that seed first")
         resume = (run_dir / "checkpoints").is_dir() and any((run_dir / "checkpoints").iterdir())
         if not resume and run_dir.is_dir() and any(run_dir.iterdir()):
             # stopped before its first checkpoint: nothing to resume, start the variant over
@@ -330,7 +350,7 @@ def shipped_entry(name: str, variant: str, model: str, summary: str, root: Path,
     if init:  # the training machine's path, as the study's layout names it
         cfg["transfer"]["init_from"] = str(Path(init).relative_to(root.parent.parent)) \
             if Path(init).is_relative_to(root.parent.parent) else init
-    order = ["pointpillars"] if variant == "pointpillars" else ["pointpillars", variant]
+    order = lineage(variant)
     command = "python benchmarks/study.py run --only " + " ".join(order)
     test = result["test"]
     metrics = {k: result[k] for k in ("NDS", "mAP", "mATE", "mASE", "mAOE", "classes", "bins")}

@@ -49,6 +49,17 @@ def test_resume_continues_exactly(model, tmp_path, train_cache) -> None:
     assert all(torch.allclose(a[k].float(), b[k].float(), atol=1e-6) for k in a)
 
 
+def test_a_resume_keeps_one_record_per_step(tmp_path, train_cache) -> None:
+    cfg = small_config("pointpillars", train_cache, steps=8, checkpoint={"every": 4, "keep_last": 2})
+    run = tmp_path / "cut"
+    losses_of(cfg, run, stop_at=7)  # steps 5 and 6 were logged after the step-4 checkpoint
+    assert [r["step"] for r in read_jsonl(run / "metrics.jsonl")] == [1, 2, 3, 4, 5, 6]
+    rest = losses_of(cfg, run, resume=True)
+    records = read_jsonl(run / "metrics.jsonl")
+    assert [r["step"] for r in records if r["kind"] == "train"] == list(range(1, 9))
+    assert {r["step"]: r["loss"] for r in records if r["kind"] == "train" and r["step"] > 4} == rest
+
+
 def test_a_run_writes_its_folder_and_learns(tmp_path, train_cache) -> None:
     cfg = small_config("pointpillars", train_cache, steps=30, eval={"every": 15, "frames": 2, "past_scans": 2})
     cfg["optim"] = {"lr": 0.003}

@@ -77,6 +77,17 @@ def _append_jsonl(path: Path, record: dict[str, Any]) -> None:
         out.write(json.dumps(record) + "\n")
 
 
+def _drop_records_after(path: Path, step: int) -> None:
+    """Keep metrics.jsonl's records up to `step` (the checkpoint a resume starts from): the steps an
+    interrupted process logged after it are trained again, and each step keeps one record."""
+    if not path.is_file():
+        return
+    lines = path.read_text(encoding="utf-8").splitlines()
+    kept = [line for line in lines if line.strip() and int(json.loads(line).get("step", 0)) <= step]
+    if len(kept) != len(lines):
+        write_text_atomic(path, "".join(line + "\n" for line in kept))
+
+
 def _log(msg: str, dist: DistInfo) -> None:
     if dist.is_main:
         print(msg, file=sys.stderr, flush=True)
@@ -243,6 +254,8 @@ class _Run:
         if state.get("scaler"):
             self.scaler.load_state_dict(state["scaler"])
         self.sampler.load_state_dict(state["sampler"])
+        if self.dist.is_main:
+            _drop_records_after(self.metrics_file, self.step)
         _log(f"resumed {self.run_dir} at step {self.step} from {latest.name}", self.dist)
 
     def _loader(self) -> torch.utils.data.DataLoader:

@@ -71,6 +71,7 @@ class Variant:
     seeds: tuple[int, ...] = (0,)
     overrides: dict[str, Any] = field(default_factory=dict)
     init: str | None = None  # a variant whose best weights (same seed) this one starts from, nothing frozen
+    data: dict[str, Any] = field(default_factory=dict)  # merged into the config's "data" section
 
     def run_name(self, seed: int) -> str:
         return self.name if seed == 0 else f"{self.name}-s{seed}"
@@ -88,8 +89,11 @@ ABLATION_STEPS = 1200  # every ablation row, its own conv reference included
 VARIANTS: tuple[Variant, ...] = (
     # the three main models: `tp train`'s shipped lite-120m configs (PointPillars' unchanged)
     Variant("pointpillars_base", "pointpillars", "PointPillars, first cosine (the shipped config)", (), 6000, 150),
+    # the second cosine also turns boxes with fewer than min_points points into background (the first one
+    # masked them, so nothing taught it that no points is no object: on the Ouster drive its boxes sit in empty,
+    # dark-ground space beyond 25 m and grew from ~190 to ~250 a frame over its last 1,500 steps)
     Variant("pointpillars", "pointpillars", "PointPillars", ("3", "4"), PP_MORE_STEPS, 600,
-            init="pointpillars_base"),
+            init="pointpillars_base", data={"sparse_boxes": "background"}),
     Variant("mf_pointpillars", "mf_pointpillars", "MF PointPillars (3 scans)", ("3", "4"), MF_STEPS, 150),
     Variant("timepillars_conv", "timepillars", "TimePillars, conv motion", ("3", "4"), MAIN_TP_STEPS, 150),
     # ablations at one shorter budget, in the order they run: Table 2 (aux task), Table 1 (GRU placement),
@@ -152,6 +156,8 @@ def train_config(v: Variant, seed: int, root: Path) -> dict[str, Any]:
     # core per sample), which preempts torch's threads: the PointPillars v2 run went from 1.6-1.8 s a step
     # with 2 threads to 0.9 s with 1 (the worker's point transforms also moved off the BLAS threads)
     cfg.update(steps=v.steps, max_minutes=v.max_minutes, seed=seed, threads=STUDY_THREADS)
+    if v.data:
+        cfg["data"] = {**cfg.get("data", {}), **v.data}
     if v.init is not None:
         start = root / BY_NAME[v.init].run_name(seed) / "best.safetensors"
         cfg["transfer"] = {"init_from": str(start), "freeze": []}

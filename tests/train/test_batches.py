@@ -12,7 +12,7 @@ import tp_plugin.data  # noqa: F401  (registers "synthetic")
 from tp_plugin.data.types import Boxes, Frame, Scan
 from tp_plugin.registries import DATASETS
 from tp_plugin.train.augment import AugmentConfig, sample_augmentation
-from tp_plugin.train.batches import TrainFrames, in_region, sparse_boxes_ignored
+from tp_plugin.train.batches import TrainFrames, in_region, sparse_boxes_dropped, sparse_boxes_ignored
 from tp_plugin.train.render_cache import RenderCache
 from tp_plugin.train.sampling import SampleRequest
 
@@ -87,6 +87,29 @@ def test_boxes_with_too_few_points_are_ignored(tmp_path: Path) -> None:
         TrainFrames(RenderCache(ds, tmp_path), single_scan_model((0.0, 1.0), (0.0, 1.0)), off, min_points=0)
 
 
+def test_sparse_boxes_become_background_when_asked(tmp_path: Path) -> None:
+    """sparse_boxes 'background': the boxes the dataset's own owner counts put under min_points are gone
+    (their cells are negatives), every other box is there and not ignored."""
+    cfg = DATASETS.preset_config("synthetic", "fast")
+    cfg.update({"num_past": 0, "num_frames": 3})
+    ds = DATASETS.build(cfg)
+    s = ds.settings
+    off = AugmentConfig(enabled=False)
+    frames = TrainFrames(RenderCache(ds, tmp_path), single_scan_model(tuple(s.x_range), tuple(s.y_range)), off,
+                         min_points=3, sparse_boxes="background")
+    dropped = 0
+    for index in range(3):
+        rendered = ds.render(index)
+        counts = rendered.point_counts[:, 0]
+        want = sorted(rendered.frame.boxes.track_id[counts >= 3].tolist())
+        got = frames[SampleRequest(index, 0, 1)].frame.boxes
+        assert sorted(got.track_id.tolist()) == want and not got.ignore.any()
+        dropped += int((counts < 3).sum())
+    assert dropped > 0
+    with pytest.raises(ValueError, match="sparse_boxes"):
+        TrainFrames(RenderCache(ds, tmp_path), single_scan_model((0.0, 1.0), (0.0, 1.0)), off, sparse_boxes="mask")
+
+
 def test_sparse_boxes_without_counts_use_the_keyframe_points() -> None:
     pts = np.zeros((5, 4), np.float32)
     pts[:2, :3] = [[1.0, 0.0, 0.5], [1.2, 0.1, 0.5]]  # 2 points in box 0
@@ -97,3 +120,6 @@ def test_sparse_boxes_without_counts_use_the_keyframe_points() -> None:
     assert sparse_boxes_ignored(frame, None, 3).boxes.ignore.tolist() == [True, False]
     assert sparse_boxes_ignored(frame, None, 1) is frame
     assert sparse_boxes_ignored(frame, np.array([[3], [2]]), 3).boxes.ignore.tolist() == [False, True]
+    assert sparse_boxes_dropped(frame, None, 3).boxes.track_id.tolist() == [1]
+    assert sparse_boxes_dropped(frame, None, 2) is frame
+    assert sparse_boxes_dropped(frame, np.array([[0], [5]]), 1).boxes.track_id.tolist() == [1]  # none inside

@@ -52,7 +52,8 @@ def test_pointpillars_is_the_shipped_config(study, tmp_path):
     start = str(tmp_path / "pointpillars_base-s1" / "best.safetensors")
     more = {**shipped, "seed": 1, "steps": study.PP_MORE_STEPS,
             "max_minutes": study.BY_NAME["pointpillars"].max_minutes,
-            "transfer": {"init_from": start, "freeze": []}}
+            "transfer": {"init_from": start, "freeze": []},
+            "data": {**shipped["data"], "sparse_boxes": "background"}}
     assert resolved(study, "pointpillars", tmp_path, seed=1) == train_config_dict(validate_train_config(more))
     assert study.lineage("pointpillars") == ["pointpillars_base", "pointpillars"]
     assert study.lineage("timepillars_conv") == ["pointpillars_base", "pointpillars", "timepillars_conv"]

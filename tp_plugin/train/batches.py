@@ -70,9 +70,12 @@ class TrainFrames(torch.utils.data.Dataset[TrainSample]):
     """Map-style dataset over a frame source, indexed by SampleRequest (see the module docstring)."""
 
     def __init__(self, cache: FrameSource, model: Any, augment: AugmentConfig, bank: ObjectBank | None = None,
-                 min_points: int = 1) -> None:
+                 min_points: int = 1, sparse_boxes: str = "ignore") -> None:
         if isinstance(min_points, bool) or not isinstance(min_points, int) or min_points < 1:
             raise ValueError(f"min_points must be an integer >= 1, got {min_points!r}")
+        if sparse_boxes not in ("ignore", "background"):
+            raise ValueError(f"sparse_boxes must be 'ignore' or 'background', got {sparse_boxes!r}")
+        self.sparse_boxes = sparse_boxes
         self.cache = cache
         self.model = model
         self.augment = augment
@@ -86,7 +89,10 @@ class TrainFrames(torch.utils.data.Dataset[TrainSample]):
     def __getitem__(self, request: SampleRequest) -> TrainSample:
         num_scans = scans_read(self.model, request.num_past)
         cached = self.cache.frame(request.index, num_scans, boxes="crop")
-        frame = sparse_boxes_ignored(cached.frame, cached.point_counts, self.min_points)
+        if self.sparse_boxes == "background":
+            frame = sparse_boxes_dropped(cached.frame, cached.point_counts, self.min_points)
+        else:
+            frame = sparse_boxes_ignored(cached.frame, cached.point_counts, self.min_points)
         rng = np.random.default_rng(request.seed)
         frame = augment_frame(frame, self.augment, rng, self.bank, self.region) if self.augment.enabled else frame
         return TrainSample(in_region(frame, self.region), request.seed, cached.skipped)
@@ -103,6 +109,17 @@ def sparse_boxes_ignored(frame: Frame, counts: np.ndarray | None, min_points: in
     if (ignore == b.ignore).all():
         return frame
     return replace(frame, boxes=Boxes(b.center, b.size, b.yaw, b.label, ignore, b.track_id, b.score))
+
+
+def sparse_boxes_dropped(frame: Frame, counts: np.ndarray | None, min_points: int) -> Frame:
+    """`frame` without its boxes of fewer than `min_points` points (summed over the scans read, as in
+    `sparse_boxes_ignored`; at least 1, so a box with none always goes): their cells become background."""
+    if not len(frame.boxes):
+        return frame
+    b = frame.boxes
+    total = box_support(frame.key.points, b).counts if counts is None else np.asarray(counts).sum(axis=1)
+    keep = total >= max(min_points, 1)
+    return frame if keep.all() else replace(frame, boxes=b.select(keep))
 
 
 def in_region(frame: Frame, region: tuple[tuple[float, float], tuple[float, float]]) -> Frame:

@@ -96,6 +96,11 @@ class DataConfig(ConfigModel):
     min_points: int = Field(1, ge=1, le=1000, description="a box is a positive only with at least this many points "
                             "in the scans the model reads; with fewer it is ignored (masked out of both losses). "
                             "1: every box with a point, the dataset's own rule")
+    sparse_boxes: Literal["ignore", "background"] = Field(
+        "ignore", description="what a box with fewer than min_points points (and one with none) becomes in "
+        "training: 'ignore' masks its cells out of both losses; 'background' drops it, so its cells are "
+        "negatives and the detector learns that no points is no object (mmdetection3d's "
+        "ObjectMinPointsFilter, OpenPCDet's min-points filters)")
     augment: AugmentConfig = Field(default_factory=AugmentConfig)
 
 

@@ -260,7 +260,7 @@ class _Run:
 
     def _loader(self) -> torch.utils.data.DataLoader:
         frames = TrainFrames(self.train_cache, self.model, self.cfg.data.augment, self._object_bank(),
-                             self.cfg.data.min_points)
+                             self.cfg.data.min_points, self.cfg.data.sparse_boxes)
         workers = self.cfg.data.workers
         return torch.utils.data.DataLoader(frames, batch_sampler=self.sampler, collate_fn=Collator(self.model),
                                            num_workers=workers, worker_init_fn=seed_worker if workers else None,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 from types import SimpleNamespace
+from typing import Any
 
 import numpy as np
 import pytest
@@ -63,16 +64,21 @@ def test_in_region_keeps_centres_in_the_half_open_rectangle() -> None:
     assert inside is kept  # nothing to cut: the same frame
 
 
-def test_boxes_with_too_few_points_are_ignored(tmp_path: Path) -> None:
-    """min_points: oracle = the dataset's own per-object point counts of the keyframe (owner ids of the
-    ray-cast points), independent of the cache and of the point-in-box test."""
+def _unaugmented(tmp_path: Path, **options: Any) -> tuple[Any, TrainFrames]:
+    """Three single-scan frames of the fast world and TrainFrames over them, augmentation off."""
     cfg = DATASETS.preset_config("synthetic", "fast")
     cfg.update({"num_past": 0, "num_frames": 3})
     ds = DATASETS.build(cfg)
     s = ds.settings
+    model = single_scan_model(tuple(s.x_range), tuple(s.y_range))
+    return ds, TrainFrames(RenderCache(ds, tmp_path), model, AugmentConfig(enabled=False), **options)
+
+
+def test_boxes_with_too_few_points_are_ignored(tmp_path: Path) -> None:
+    """min_points: oracle = the dataset's own per-object point counts of the keyframe (owner ids of the
+    ray-cast points), independent of the cache and of the point-in-box test."""
+    ds, frames = _unaugmented(tmp_path, min_points=3)
     off = AugmentConfig(enabled=False)
-    frames = TrainFrames(RenderCache(ds, tmp_path), single_scan_model(tuple(s.x_range), tuple(s.y_range)), off,
-                         min_points=3)
     sparse = 0
     for index in range(3):
         rendered = ds.render(index)
@@ -90,13 +96,8 @@ def test_boxes_with_too_few_points_are_ignored(tmp_path: Path) -> None:
 def test_sparse_boxes_become_background_when_asked(tmp_path: Path) -> None:
     """sparse_boxes 'background': the boxes the dataset's own owner counts put under min_points are gone
     (their cells are negatives), every other box is there and not ignored."""
-    cfg = DATASETS.preset_config("synthetic", "fast")
-    cfg.update({"num_past": 0, "num_frames": 3})
-    ds = DATASETS.build(cfg)
-    s = ds.settings
+    ds, frames = _unaugmented(tmp_path, min_points=3, sparse_boxes="background")
     off = AugmentConfig(enabled=False)
-    frames = TrainFrames(RenderCache(ds, tmp_path), single_scan_model(tuple(s.x_range), tuple(s.y_range)), off,
-                         min_points=3, sparse_boxes="background")
     dropped = 0
     for index in range(3):
         rendered = ds.render(index)

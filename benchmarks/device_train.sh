@@ -45,6 +45,9 @@ run)
     if [ -n "${FRAMES:-}" ]; then  # a dry run here: DEVICE=cpu AMP=false WORKERS=1 FRAMES=4 OUT=/tmp/x ...
         sets+=(--set "train_data.num_frames=$FRAMES")
     fi
+    if [ -n "${SPARSE_BOXES:-}" ]; then  # the study's second PointPillars cosine: SPARSE_BOXES=background
+        sets+=(--set "data.sparse_boxes=\"$SPARSE_BOXES\"")
+    fi
     if [ -n "$init" ]; then
         sets+=(--set "transfer={\"init_from\": \"$init\", \"freeze\": []}")
     fi

@@ -163,7 +163,7 @@ def train_config(v: Variant, seed: int, root: Path) -> dict[str, Any]:
         cfg["transfer"] = {"init_from": str(start), "freeze": []}
     if v.model == "timepillars":
         cfg["model"] = timepillars_model(v)
-        pp = root / BY_NAME["pointpillars"].run_name(seed) / "best.safetensors"
+        pp = root / BY_NAME[lineage(v.name)[-2]].run_name(seed) / "best.safetensors"
         cfg["transfer"] = {"init_from": str(pp), "freeze": list(FREEZE)}
         # the shipped cycle (k in [1, 10] past scans warm the memory, then the annotated keyframe); the val
         # and test keyframes are streamed over SCANS - 1 past scans, as the paper's Table 3 compares
@@ -208,8 +208,8 @@ def _run_variant(v: Variant, seed: int, root: Path, progress: bool) -> dict[str,
     if not (run_dir / "last.safetensors").is_file():
         start = cfg.get("transfer", {}).get("init_from")
         if start and not Path(start).is_file():
-            first = v.init or "pointpillars"
-            raise SystemExit(f"[study] {v.run_name(seed)} needs {start}: run the {first} variant of that seed first")
+            raise SystemExit(f"[study] {v.run_name(seed)} needs {start}: run the {lineage(v.name)[-2]} variant of "
+                             "that seed first")
         resume = (run_dir / "checkpoints").is_dir() and any((run_dir / "checkpoints").iterdir())
         if not resume and run_dir.is_dir() and any(run_dir.iterdir()):
             # stopped before its first checkpoint: nothing to resume, start the variant over

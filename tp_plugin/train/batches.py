@@ -89,10 +89,8 @@ class TrainFrames(torch.utils.data.Dataset[TrainSample]):
     def __getitem__(self, request: SampleRequest) -> TrainSample:
         num_scans = scans_read(self.model, request.num_past)
         cached = self.cache.frame(request.index, num_scans, boxes="crop")
-        if self.sparse_boxes == "background":
-            frame = sparse_boxes_dropped(cached.frame, cached.point_counts, self.min_points)
-        else:
-            frame = sparse_boxes_ignored(cached.frame, cached.point_counts, self.min_points)
+        sparse = sparse_boxes_dropped if self.sparse_boxes == "background" else sparse_boxes_ignored
+        frame = sparse(cached.frame, cached.point_counts, self.min_points)
         rng = np.random.default_rng(request.seed)
         frame = augment_frame(frame, self.augment, rng, self.bank, self.region) if self.augment.enabled else frame
         return TrainSample(in_region(frame, self.region), request.seed, cached.skipped)
@@ -104,8 +102,7 @@ def sparse_boxes_ignored(frame: Frame, counts: np.ndarray | None, min_points: in
     if min_points <= 1 or not len(frame.boxes):
         return frame
     b = frame.boxes
-    total = box_support(frame.key.points, b).counts if counts is None else np.asarray(counts).sum(axis=1)
-    ignore = b.ignore | (total < min_points)
+    ignore = b.ignore | (_points_per_box(frame, counts) < min_points)
     if (ignore == b.ignore).all():
         return frame
     return replace(frame, boxes=Boxes(b.center, b.size, b.yaw, b.label, ignore, b.track_id, b.score))
@@ -116,10 +113,13 @@ def sparse_boxes_dropped(frame: Frame, counts: np.ndarray | None, min_points: in
     `sparse_boxes_ignored`; at least 1, so a box with none always goes): their cells become background."""
     if not len(frame.boxes):
         return frame
-    b = frame.boxes
-    total = box_support(frame.key.points, b).counts if counts is None else np.asarray(counts).sum(axis=1)
-    keep = total >= max(min_points, 1)
-    return frame if keep.all() else replace(frame, boxes=b.select(keep))
+    keep = _points_per_box(frame, counts) >= max(min_points, 1)
+    return frame if keep.all() else replace(frame, boxes=frame.boxes.select(keep))
+
+
+def _points_per_box(frame: Frame, counts: np.ndarray | None) -> np.ndarray:
+    """(M,) points of each box over the scans read: `counts` (M, scans) summed, or None: the keyframe's."""
+    return box_support(frame.key.points, frame.boxes).counts if counts is None else np.asarray(counts).sum(axis=1)
 
 
 def in_region(frame: Frame, region: tuple[tuple[float, float], tuple[float, float]]) -> Frame:

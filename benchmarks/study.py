@@ -78,11 +78,14 @@ class Variant:
 
 
 MF_STEPS = 3000  # see docs/study.md "Budget": sized to the measured step of the second world
-PP_MORE_STEPS = 12000
+PP_MORE_STEPS = 6000
 """PointPillars' second cosine, from the first one's best weights: 6,000 steps (the shipped config) left the
 second world's detector far from done (val mAP 0.19 and Vehicle AOE 1.21 rad at step 3,000; 190 boxes a frame
 on the Ouster drive at step 4,500): headings from the points alone need more samples than the first world's
-0-or-pi ones. Trained over several sessions (it resumes; its time cap only bounds one process)."""
+0-or-pi ones. 6,000 more steps (about 2 hours on 1 thread: one session gives a finished, measured cosine), at
+half the first cosine's peak rate (a continuation, not a fresh start: the first cosine's batch-2 losses swing
+2x from step to step at 0.002). It resumes; its time cap only bounds one process."""
+PP_MORE_OPTIM = {"lr": 0.001, "weight_decay": 0.01, "betas": [0.9, 0.999], "grad_clip": 10.0}
 MAIN_TP_STEPS = 3000
 ABLATION_STEPS = 1200  # every ablation row, its own conv reference included
 
@@ -93,7 +96,7 @@ VARIANTS: tuple[Variant, ...] = (
     # masked them, so nothing taught it that no points is no object: on the Ouster drive its boxes sit in empty,
     # dark-ground space beyond 25 m and grew from ~190 to ~250 a frame over its last 1,500 steps)
     Variant("pointpillars", "pointpillars", "PointPillars", ("3", "4"), PP_MORE_STEPS, 600,
-            init="pointpillars_base", data={"sparse_boxes": "background"}),
+            init="pointpillars_base", data={"sparse_boxes": "background"}, overrides={"optim": PP_MORE_OPTIM}),
     Variant("mf_pointpillars", "mf_pointpillars", "MF PointPillars (3 scans)", ("3", "4"), MF_STEPS, 150),
     Variant("timepillars_conv", "timepillars", "TimePillars, conv motion", ("3", "4"), MAIN_TP_STEPS, 150),
     # ablations at one shorter budget, in the order they run: Table 2 (aux task), Table 1 (GRU placement),

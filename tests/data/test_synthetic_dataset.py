@@ -199,7 +199,8 @@ def test_static_points_align_under_the_relative_transform():
     rel = relative_transform(poses[1], poses[0])
     sigma = lidar.cfg.range_noise
     p1 = prims[1]
-    static = np.flatnonzero((p1.instance < 0) & np.isin(p1.kind, [BOX, CYLINDER]))
+    # static solid surfaces (media, whose returns lie anywhere inside them, are not surfaces)
+    static = np.flatnonzero((p1.instance < 0) & np.isin(p1.kind, [BOX, CYLINDER]) & ~p1.is_medium)
     moved_d, raw_d, now_d, nn_ratio = [], [], [], []
     for w in static:
         prev = rets[0].points[rets[0].primitive == w]

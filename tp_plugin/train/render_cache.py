@@ -50,10 +50,11 @@ from tp_plugin.data.types import Boxes, Frame, Scan, dataset_index
 if TYPE_CHECKING:
     from numpy.typing import ArrayLike
 
-CACHE_FORMAT = 3
+CACHE_FORMAT = 4
 """Bumped whenever the file layout or content changes; part of the key, so old caches are not read.
 2: the rotation-ready disc crop and the per-point beam index (the v2 world).
-3: boxes annotated over the whole crop disc, not only the annotated region."""
+3: boxes annotated over the whole crop disc, not only the annotated region.
+4: foliage the beam enters and buildings with windows (the generated scene kinds' props)."""
 
 _BOX_FIELDS = ("center", "size", "yaw", "label", "track_id", "rows")
 _SCAN_FIELDS = ("points", "timestamp", "pose", "counts", "beam")

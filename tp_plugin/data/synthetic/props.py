@@ -3,7 +3,9 @@ the origin): solids that are no class, so that "a box-shaped return" is not enou
 
 `pole`, `tree` and `bush` are the v1 world's (their draws are frozen). `PROPS` names every template the
 generated scene kinds place: bins, benches, bollards, hedges, kiosks, shelters, barriers, trailers
-without a tractor, containers, cabinets, planters, bales, poles, trees, bushes.
+without a tractor, containers, cabinets, planters, bales, poles, trees, bushes. Their trees, bushes and
+hedges are foliage the beam enters (`leafy`), and most of their buildings have windows through which
+the beam sees the inside (`building`): see tp_plugin.data.synthetic.primitives.
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ from collections.abc import Callable
 import numpy as np
 
 from .primitives import BOX, CYLINDER, ELLIPSOID
-from .shapes import Row, box, truck_wheels
+from .shapes import Medium, Row, box, truck_wheels
 
 
 def pole(rng: np.random.Generator) -> list[Row]:
@@ -41,6 +43,30 @@ def bush(rng: np.random.Generator) -> list[Row]:
     rz = float(rng.uniform(0.4, 1.0))
     return [(ELLIPSOID, (0.0, 0.0, 0.6 * rz), (float(rng.uniform(0.5, 1.6)), float(rng.uniform(0.5, 1.6)), rz),
              float(rng.uniform(0, np.pi)), float(rng.uniform(0.35, 0.55)))]
+
+
+FOLIAGE_FREE_PATH = {"tree": (0.5, 2.5), "bush": (0.25, 0.9), "hedge": (0.15, 0.5)}
+"""Range (m) of the mean free path of a beam inside a tree crown, a bush and a hedge (dense foliage stops a
+beam within a few tens of centimetres, a thin crown lets some beams through)."""
+WINDOWED_SHARE = 0.85  # share of the generated scenes' buildings with windows
+
+
+def leafy(rows: list[Row], rng: np.random.Generator, kind: str) -> list[Row]:
+    """`rows` with their foliage (the ellipsoids of a tree or bush, the box of a hedge) made a medium."""
+    mfp = float(rng.uniform(*FOLIAGE_FREE_PATH[kind]))
+    medium: Medium = (mfp, 0.0, 0.0, 0.0, 0.0)
+    foliage = BOX if kind == "hedge" else ELLIPSOID
+    return [(*r[:5], medium) if r[0] == foliage else r for r in rows]  # type: ignore[misc]
+
+
+def leafy_tree(rng: np.random.Generator) -> list[Row]:
+    """`tree` with a crown the beam enters."""
+    return leafy(tree(rng), rng, "tree")
+
+
+def leafy_bush(rng: np.random.Generator) -> list[Row]:
+    """`bush` the beam enters."""
+    return leafy(bush(rng), rng, "bush")
 
 
 def bin_(rng: np.random.Generator) -> list[Row]:
@@ -73,7 +99,8 @@ def hedge(rng: np.random.Generator, length: float | None = None) -> list[Row]:
     length = float(rng.uniform(2.0, 12.0)) if length is None else length
     w = float(rng.uniform(0.6, 1.3))
     height = float(rng.uniform(0.8, 2.0))
-    return [box(-length / 2, length / 2, -w / 2, w / 2, 0.0, height, float(rng.uniform(0.4, 0.6)))]
+    return leafy([box(-length / 2, length / 2, -w / 2, w / 2, 0.0, height, float(rng.uniform(0.4, 0.6)))], rng,
+                 "hedge")
 
 
 def kiosk(rng: np.random.Generator) -> list[Row]:
@@ -160,12 +187,19 @@ def wall(length: float, height: float, thickness: float, refl: float) -> list[Ro
 
 
 def building(length: float, depth: float, height: float, rng: np.random.Generator) -> list[Row]:
-    return [box(-length / 2, length / 2, -depth / 2, depth / 2, 0.0, height, float(rng.uniform(0.2, 0.7)))]
+    """A block; most (WINDOWED_SHARE) have a grid of windows through which the beam returns from inside."""
+    row = box(-length / 2, length / 2, -depth / 2, depth / 2, 0.0, height, float(rng.uniform(0.2, 0.7)))
+    if rng.random() >= WINDOWED_SHARE:
+        return [row]
+    period, floor = float(rng.uniform(2.5, 4.5)), float(rng.uniform(2.8, 3.8))
+    medium: Medium = (float(rng.uniform(1.5, 6.0)), period, period * float(rng.uniform(0.45, 0.75)), floor,
+                      floor * float(rng.uniform(0.4, 0.7)))
+    return [(*row, medium)]
 
 
 PROPS: dict[str, Callable[[np.random.Generator], list[Row]]] = {
     "bin": bin_, "bench": bench, "bollard": bollard, "hedge": hedge, "kiosk": kiosk, "shelter": shelter,
     "barrier": barrier, "trailer": trailer, "container": container, "cabinet": cabinet, "planter": planter,
-    "bale": bale, "pole": pole, "tree": tree, "bush": bush,
+    "bale": bale, "pole": pole, "tree": leafy_tree, "bush": leafy_bush,
 }
 """Static clutter by name: solids of no class (the detector must learn they are not road users)."""

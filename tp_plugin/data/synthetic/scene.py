@@ -144,7 +144,7 @@ class Scene:
             z = z + self.surface_height(xy)[owner]
         center = np.stack([xy[owner, 0] + c * local[:, 0] - s * local[:, 1],
                            xy[owner, 1] + s * local[:, 0] + c * local[:, 1], z], axis=1)
-        moved = Primitives(shape.kind, center, shape.half, shape.yaw + yaw[owner], shape.reflectivity, owner)
+        moved = shape.placed(center, shape.yaw + yaw[owner], owner)
         return Primitives.concat([self.static, moved])
 
     def _ego_frame(self, t: float) -> tuple[float, np.ndarray]:

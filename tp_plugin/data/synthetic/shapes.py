@@ -17,8 +17,12 @@ from numpy.typing import ArrayLike
 
 from .primitives import BOX, CYLINDER, ELLIPSOID, Primitives
 
-Row = tuple[int, tuple[float, float, float], tuple[float, float, float], float, float]
-"""(kind, centre, half extents, yaw, reflectivity) of one primitive."""
+Medium = tuple[float, float, float, float, float]
+"""(mean free path, window period, window width, floor period, window height) of a solid the beam enters
+(tp_plugin.data.synthetic.primitives); window values 0: no windows."""
+Row = (tuple[int, tuple[float, float, float], tuple[float, float, float], float, float]
+       | tuple[int, tuple[float, float, float], tuple[float, float, float], float, float, Medium])
+"""(kind, centre, half extents, yaw, reflectivity[, medium]) of one primitive."""
 
 
 def box(x0, x1, y0, y1, z0, z1, refl) -> Row:
@@ -83,6 +87,7 @@ def rows_to_primitives(rows: list[Row], instance: ArrayLike) -> Primitives:
     """A primitive table from template rows and the instance id of each row."""
     if not rows:
         return Primitives.empty()
+    media = np.array([r[5] if len(r) > 5 else (0.0,) * 5 for r in rows], np.float64)  # type: ignore[misc]
     return Primitives(
         np.array([r[0] for r in rows], np.int8),
         np.array([r[1] for r in rows], np.float64),
@@ -90,6 +95,8 @@ def rows_to_primitives(rows: list[Row], instance: ArrayLike) -> Primitives:
         np.array([r[3] for r in rows], np.float64),
         np.array([r[4] for r in rows], np.float64),
         np.asarray(instance, np.int64),
+        media[:, 0].copy(),
+        media[:, 1:].copy(),
     )
 
 
@@ -98,7 +105,8 @@ def footprint(rows: list[Row], below: float = 1.2) -> tuple[float, float, float,
     reach below `below` metres (a tree's trunk, not its crown); all parts if none does."""
     low = [r for r in rows if r[1][2] - r[2][2] < below] or rows
     xs, ys = [], []
-    for kind, (cx, cy, _), (hx, hy, _), yaw, _ in low:
+    for row in low:
+        kind, (cx, cy, _), (hx, hy, _), yaw = row[:4]
         if kind == BOX:
             c, s = abs(np.cos(yaw)), abs(np.sin(yaw))
             ex, ey = c * hx + s * hy, s * hx + c * hy

@@ -275,7 +275,7 @@ class _Builder:
         c, si = np.cos(rot), np.sin(rot)
         center = np.stack([xy[owner, 0] + c * local.center[:, 0] - si * local.center[:, 1],
                            xy[owner, 1] + si * local.center[:, 0] + c * local.center[:, 1], local.center[:, 2]], 1)
-        placed = Primitives(local.kind, center, local.half, local.yaw + rot, local.reflectivity, local.instance)
+        placed = local.placed(center, local.yaw + rot)
         return placed.take(np.flatnonzero(self._fits(s, d, span)[owner]))
 
 

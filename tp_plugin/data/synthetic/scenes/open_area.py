@@ -122,14 +122,14 @@ class OpenAreaScenes:
             for _ in range(rng.poisson(22.0 * clutter)):
                 x, y, _ = st.pose(float(rng.uniform(lo, hi)), side * (start + float(rng.exponential(12.0))))
                 tree = rng.random() < 0.85
-                world.prop(x, y, float(rng.uniform(-np.pi, np.pi)), props.tree(rng) if tree else props.bush(rng),
-                           name="tree" if tree else "bush")
+                rows = props.leafy_tree(rng) if tree else props.leafy_bush(rng)
+                world.prop(x, y, float(rng.uniform(-np.pi, np.pi)), rows, name="tree" if tree else "bush")
             return
         if rng.random() < 0.4 * clutter:  # a tree line along the road
             d = side * (edge + float(rng.uniform(2.5, 6.0)))
             for s in np.arange(lo + float(rng.uniform(0.0, 10.0)), hi, float(rng.uniform(8.0, 16.0))):
                 x, y, _ = st.pose(float(s), d)
-                world.prop(x, y, 0.0, props.tree(rng), name="tree")
+                world.prop(x, y, 0.0, props.leafy_tree(rng), name="tree")
         if rng.random() < 0.35 * clutter:  # a hedgerow or a fence along the field
             d = side * (edge + float(rng.uniform(1.5, 8.0)))
             length = float(rng.uniform(0.2, 1.0)) * (hi - lo)

@@ -272,7 +272,7 @@ class World:
         c, s = np.cos(pyaw), np.sin(pyaw)
         center = np.stack([px + c * local.center[:, 0] - s * local.center[:, 1],
                            py + s * local.center[:, 0] + c * local.center[:, 1], local.center[:, 2] + lift], 1)
-        placed = Primitives(local.kind, center, local.half, local.yaw + pyaw, local.reflectivity, local.instance)
+        placed = local.placed(center, local.yaw + pyaw)
         return placed, np.array(group, np.int64)
 
 

@@ -86,6 +86,11 @@ on the Ouster drive at step 4,500): headings from the points alone need more sam
 half the first cosine's peak rate (a continuation, not a fresh start: the first cosine's batch-2 losses swing
 2x from step to step at 0.002). It resumes; its time cap only bounds one process."""
 PP_MORE_OPTIM = {"lr": 0.001, "weight_decay": 0.01, "betas": [0.9, 0.999], "grad_clip": 10.0}
+PP_MEDIA_STEPS = 4000
+"""PointPillars' third cosine, from the second's best weights, on the world with media (foliage and windows the
+beam enters: CACHE_FORMAT 4). The first two trained on solid props only (CACHE_FORMAT 3); their runs
+(`pointpillars_base`, `pointpillars_c2`) are kept as they were trained, and a study run from scratch trains
+all three on the current world."""
 MAIN_TP_STEPS = 3000
 ABLATION_STEPS = 1200  # every ablation row, its own conv reference included
 
@@ -95,8 +100,13 @@ VARIANTS: tuple[Variant, ...] = (
     # the second cosine also turns boxes with fewer than min_points points into background (the first one
     # masked them, so nothing taught it that no points is no object: on the Ouster drive its boxes sit in empty,
     # dark-ground space beyond 25 m and grew from ~190 to ~250 a frame over its last 1,500 steps)
-    Variant("pointpillars", "pointpillars", "PointPillars", ("3", "4"), PP_MORE_STEPS, 600,
+    Variant("pointpillars_c2", "pointpillars", "PointPillars, second cosine", (), PP_MORE_STEPS, 600,
             init="pointpillars_base", data={"sparse_boxes": "background"}, overrides={"optim": PP_MORE_OPTIM}),
+    # the third on the world with media: the second's Ouster boxes went from 135 to 208 a frame between its
+    # steps 2,000 and 3,000, two thirds of them at or behind tall structures, where the real scan has returns
+    # from inside buildings and crowns that the solid props never gave
+    Variant("pointpillars", "pointpillars", "PointPillars", ("3", "4"), PP_MEDIA_STEPS, 600,
+            init="pointpillars_c2", data={"sparse_boxes": "background"}, overrides={"optim": PP_MORE_OPTIM}),
     Variant("mf_pointpillars", "mf_pointpillars", "MF PointPillars (3 scans)", ("3", "4"), MF_STEPS, 150),
     Variant("timepillars_conv", "timepillars", "TimePillars, conv motion", ("3", "4"), MAIN_TP_STEPS, 150),
     # ablations at one shorter budget, in the order they run: Table 2 (aux task), Table 1 (GRU placement),

@@ -36,7 +36,7 @@ def resolved(study, name: str, root: Path, seed: int = 0) -> dict:
 def test_every_variant_is_a_valid_train_config(study, tmp_path):
     load_builtins()
     names = [v.name for v in study.VARIANTS]
-    assert len(set(names)) == len(names) == 11
+    assert len(set(names)) == len(names) == 12
     for name in names:
         cfg = resolved(study, name, tmp_path)
         assert cfg["steps"] == study.BY_NAME[name].steps and cfg["train_data"]["split"] == "train"
@@ -48,15 +48,18 @@ def test_pointpillars_is_the_shipped_config(study, tmp_path):
     # the study pins the thread count of its machine, a run-time setting that changes nothing learnt
     shipped["threads"] = study.STUDY_THREADS
     assert resolved(study, "pointpillars_base", tmp_path) == train_config_dict(validate_train_config(shipped))
-    # the main PointPillars is a second cosine of the same config from the first one's best weights
-    start = str(tmp_path / "pointpillars_base-s1" / "best.safetensors")
-    more = {**shipped, "seed": 1, "steps": study.PP_MORE_STEPS,
-            "max_minutes": study.BY_NAME["pointpillars"].max_minutes,
-            "transfer": {"init_from": start, "freeze": []},
-            "data": {**shipped["data"], "sparse_boxes": "background"}}
-    assert resolved(study, "pointpillars", tmp_path, seed=1) == train_config_dict(validate_train_config(more))
-    assert study.lineage("pointpillars") == ["pointpillars_base", "pointpillars"]
-    assert study.lineage("timepillars_conv") == ["pointpillars_base", "pointpillars", "timepillars_conv"]
+    # the main PointPillars is a third cosine of the same config; the second starts from the first one's best
+    # weights and the third from the second's, both at the lower peak rate and with sparse boxes as background
+    for name, start, steps in (("pointpillars_c2", "pointpillars_base", study.PP_MORE_STEPS),
+                               ("pointpillars", "pointpillars_c2", study.PP_MEDIA_STEPS)):
+        more = {**shipped, "seed": 1, "steps": steps, "max_minutes": study.BY_NAME[name].max_minutes,
+                "transfer": {"init_from": str(tmp_path / f"{start}-s1" / "best.safetensors"), "freeze": []},
+                "data": {**shipped["data"], "sparse_boxes": "background"},
+                "optim": {**shipped["optim"], "lr": 0.001}}
+        assert resolved(study, name, tmp_path, seed=1) == train_config_dict(validate_train_config(more))
+    assert study.lineage("pointpillars") == ["pointpillars_base", "pointpillars_c2", "pointpillars"]
+    assert study.lineage("timepillars_conv") == ["pointpillars_base", "pointpillars_c2", "pointpillars",
+                                                 "timepillars_conv"]
     assert study.lineage("mf_pointpillars") == ["mf_pointpillars"]  # trained from scratch
 
 

@@ -107,7 +107,10 @@ VARIANTS: tuple[Variant, ...] = (
     # from inside buildings and crowns that the solid props never gave
     Variant("pointpillars", "pointpillars", "PointPillars", ("3", "4"), PP_MEDIA_STEPS, 600,
             init="pointpillars_c2", data={"sparse_boxes": "background"}, overrides={"optim": PP_MORE_OPTIM}),
-    Variant("mf_pointpillars", "mf_pointpillars", "MF PointPillars (3 scans)", ("3", "4"), MF_STEPS, 150),
+    # MF starts from the main PointPillars' best weights too, as TimePillars does (its encoder's first layer reads
+    # 5 point features, not 4, and starts afresh): a fair third model, not one with a sixth of the others' steps
+    Variant("mf_pointpillars", "mf_pointpillars", "MF PointPillars (3 scans)", ("3", "4"), MF_STEPS, 150,
+            init="pointpillars", data={"sparse_boxes": "background"}, overrides={"optim": PP_MORE_OPTIM}),
     Variant("timepillars_conv", "timepillars", "TimePillars, conv motion", ("3", "4"), MAIN_TP_STEPS, 150),
     # ablations at one shorter budget, in the order they run: Table 2 (aux task), Table 1 (GRU placement),
     # the motion rows of Table 3b, then Table 2's no-warp starts (their time cap is 40 minutes: other work shared

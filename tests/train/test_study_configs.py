@@ -60,7 +60,12 @@ def test_pointpillars_is_the_shipped_config(study, tmp_path):
     assert study.lineage("pointpillars") == ["pointpillars_base", "pointpillars_c2", "pointpillars"]
     assert study.lineage("timepillars_conv") == ["pointpillars_base", "pointpillars_c2", "pointpillars",
                                                  "timepillars_conv"]
-    assert study.lineage("mf_pointpillars") == ["mf_pointpillars"]  # trained from scratch
+    # MF PointPillars starts from the main PointPillars too (the first layer of its encoder does not fit)
+    assert study.lineage("mf_pointpillars") == ["pointpillars_base", "pointpillars_c2", "pointpillars",
+                                                "mf_pointpillars"]
+    mf = resolved(study, "mf_pointpillars", tmp_path, seed=1)
+    assert mf["transfer"] == {"init_from": str(tmp_path / "pointpillars-s1" / "best.safetensors"), "freeze": []}
+    assert mf["data"]["sparse_boxes"] == "background" and mf["optim"]["lr"] == 0.001
 
 
 def test_timepillars_variants_follow_the_protocol(study, tmp_path):

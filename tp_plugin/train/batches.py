@@ -76,6 +76,7 @@ class TrainFrames(torch.utils.data.Dataset[TrainSample]):
         if sparse_boxes not in ("ignore", "background"):
             raise ValueError(f"sparse_boxes must be 'ignore' or 'background', got {sparse_boxes!r}")
         self.sparse_boxes = sparse_boxes
+        self._sparse = sparse_boxes_dropped if sparse_boxes == "background" else sparse_boxes_ignored
         self.cache = cache
         self.model = model
         self.augment = augment
@@ -89,8 +90,7 @@ class TrainFrames(torch.utils.data.Dataset[TrainSample]):
     def __getitem__(self, request: SampleRequest) -> TrainSample:
         num_scans = scans_read(self.model, request.num_past)
         cached = self.cache.frame(request.index, num_scans, boxes="crop")
-        sparse = sparse_boxes_dropped if self.sparse_boxes == "background" else sparse_boxes_ignored
-        frame = sparse(cached.frame, cached.point_counts, self.min_points)
+        frame = self._sparse(cached.frame, cached.point_counts, self.min_points)
         rng = np.random.default_rng(request.seed)
         frame = augment_frame(frame, self.augment, rng, self.bank, self.region) if self.augment.enabled else frame
         return TrainSample(in_region(frame, self.region), request.seed, cached.skipped)

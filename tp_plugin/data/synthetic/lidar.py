@@ -172,12 +172,12 @@ class SpinningLidar:
         pid, beam, col, counts = self._pairs(prims, az_offset)
         if len(pid):
             t = self._intersect_pairs(prims, pid, beam, col, counts, ce, se, ca, sa)
-            media = np.flatnonzero(prims.is_medium[pid] & (t < t_best[beam * n_cols + col]))
+            ray = beam * n_cols + col
+            media = np.flatnonzero(prims.is_medium[pid] & (t < t_best[ray]))
             if len(media):  # foliage and windows: where the beams that enter stop (no draw without media)
                 b_m, c_m = beam[media], col[media]
                 rays_m = np.stack([ce[b_m] * ca[c_m], ce[b_m] * sa[c_m], se[b_m]], 1)
                 t[media] = media_depths(prims, pid[media], t[media], self.origin, rays_m, rng)
-            ray = beam * n_cols + col
             keep = t < t_best[ray]
             pid, ray, t = pid[keep], ray[keep], t[keep]
             np.minimum.at(t_best, ray, t)

@@ -104,21 +104,29 @@ def intersect(prims: Primitives, pid: np.ndarray, origin: np.ndarray, direction:
     `origin` (3,) is shared by all rays; `direction` (K, 3) unit vectors. Misses give +inf. A ray that
     starts inside a solid does not see it. (The LiDAR uses the same kernels through `intersect_local`.)
     """
-    rel = origin[None, :] - prims.center
-    cos, sin = np.cos(prims.yaw), np.sin(prims.yaw)
-    out = np.full(len(pid), np.inf)
+    return _first(*_spans(prims, pid, *_local_rays(prims, pid, origin, direction)), t_min)
+
+
+def _local_rays(prims: Primitives, pid: np.ndarray, origin: np.ndarray,
+                direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The rays (origin (3,), direction (K, 3)) in the frame of their solid pid (K,): origins and directions (K, 3)."""
+    rel = origin[None, :] - prims.center[pid]
+    c, s = np.cos(prims.yaw[pid]), np.sin(prims.yaw[pid])
+    o = np.stack([c * rel[:, 0] + s * rel[:, 1], c * rel[:, 1] - s * rel[:, 0], rel[:, 2]], 1)
+    d = np.stack([c * direction[:, 0] + s * direction[:, 1], c * direction[:, 1] - s * direction[:, 0],
+                  direction[:, 2]], 1)
+    return o, d
+
+
+def _spans(prims: Primitives, pid: np.ndarray, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(t_near, t_far) of local rays o, d (K, 3) through their solids pid (K,), whatever their kinds."""
+    t_near, t_far = np.full(len(pid), np.inf), np.full(len(pid), -np.inf)
+    half = prims.half[pid]
     for kind in (BOX, CYLINDER, ELLIPSOID):
-        sel = np.flatnonzero(prims.kind[pid] == kind)
-        if not len(sel):
-            continue
-        p = pid[sel]
-        c, s = cos[p], sin[p]
-        dx, dy, dz = direction[sel, 0], direction[sel, 1], direction[sel, 2]
-        ox = c * rel[p, 0] + s * rel[p, 1]
-        oy = c * rel[p, 1] - s * rel[p, 0]
-        out[sel] = intersect_local(kind, ox, oy, rel[p, 2], c * dx + s * dy, c * dy - s * dx, dz,
-                                   prims.half[p, 0], prims.half[p, 1], prims.half[p, 2], t_min)
-    return out
+        k = np.flatnonzero(prims.kind[pid] == kind)
+        if len(k):
+            t_near[k], t_far[k] = span_local(kind, *o[k].T, *d[k].T, *half[k].T)
+    return t_near, t_far
 
 
 def intersect_local(kind: int, ox, oy, oz, dx, dy, dz, hx, hy, hz, t_min: float) -> np.ndarray:
@@ -153,17 +161,9 @@ def media_depths(prims: Primitives, pid: np.ndarray, t: np.ndarray, origin: np.n
     if not len(live):
         return out
     p = pid[live]
-    rel = origin[None, :] - prims.center[p]
-    c, s = np.cos(prims.yaw[p]), np.sin(prims.yaw[p])
-    d = direction[live]
-    o_l = np.stack([c * rel[:, 0] + s * rel[:, 1], c * rel[:, 1] - s * rel[:, 0], rel[:, 2]], 1)
-    d_l = np.stack([c * d[:, 0] + s * d[:, 1], c * d[:, 1] - s * d[:, 0], d[:, 2]], 1)
+    o_l, d_l = _local_rays(prims, p, origin, direction[live])
+    t_far = _spans(prims, p, o_l, d_l)[1]
     half = prims.half[p]
-    t_far = np.empty(len(live))
-    for kind in (BOX, CYLINDER, ELLIPSOID):
-        k = np.flatnonzero(prims.kind[p] == kind)
-        if len(k):
-            t_far[k] = span_local(kind, *o_l[k].T, *d_l[k].T, *half[k].T)[1]
     t_in = out[live]
     win = prims.windows[p]
     glazed = win[:, 0] > 0
@@ -174,9 +174,9 @@ def media_depths(prims: Primitives, pid: np.ndarray, t: np.ndarray, origin: np.n
     e = np.flatnonzero(enters)
     stop = t_in[e] + rng.exponential(prims.mean_free_path[p[e]])
     far = t_far[e]
-    lost = glazed[e] & (rng.random(len(e)) < WINDOW_NO_RETURN)
-    out[live[e]] = np.where(glazed[e] & ~lost, np.minimum(stop, far - 1e-3), np.where(stop <= far, stop, np.inf))
-    out[live[e[lost]]] = np.inf
+    lost = rng.random(len(e)) < WINDOW_NO_RETURN  # drawn for every entering beam; only glazed ones use it
+    inside = np.where(glazed[e], ~lost, stop <= far)
+    out[live[e]] = np.where(inside, np.where(glazed[e], np.minimum(stop, far - 1e-3), stop), np.inf)
     return out
 
 

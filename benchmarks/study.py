@@ -234,6 +234,8 @@ def _run_variant(v: Variant, seed: int, root: Path, progress: bool) -> dict[str,
         print(f"[study] {v.run_name(seed)}: {'resuming' if resume else 'training'} ({v.steps} steps, "
               f"at most {v.max_minutes:g} min)", flush=True)
         train(None if resume else cfg, run_dir, resume=resume, progress=progress)
+    if not (run_dir / CALIBRATED).is_file():
+        calibrate_run(run_dir)
     result = evaluate_test(run_dir)
     result["variant"] = {"name": v.name, "seed": seed, "label": v.label, "tables": list(v.tables),
                          "steps_planned": v.steps, "max_minutes": v.max_minutes}
@@ -258,9 +260,39 @@ def split_configs(train_data: dict[str, Any]) -> dict[str, dict[str, Any]]:
     return {"test": test, "heldout_sensor": {**test, "sensors": [{"preset": HELDOUT_SENSOR}]}, "v1_world": v1}
 
 
+CALIBRATED = "calibrated.safetensors"
+"""The run's best-val weights with their class scores calibrated on the val split: what is tested and shipped."""
+CALIBRATION_FRAMES = 60
+
+
+def calibrate_run(run_dir: Path) -> dict[str, Any]:
+    """Calibrate the run's best-val weights on its val split (tp_plugin.eval.calibration, as `tp calibrate
+    RUN_DIR` does, reading the val frames from the render cache) into CALIBRATED and calibration.json."""
+    from tp_plugin.eval.calibration import calibrate
+    from tp_plugin.models.weights import load_weights, save_weights
+    from tp_plugin.registries import MODELS, load_builtins
+    from tp_plugin.train.config import train_config_dict, validate_train_config
+    from tp_plugin.train.evaluate import val_frames
+
+    load_builtins()
+    config = json.loads((run_dir / "config.json").read_text())
+    cfg = validate_train_config(config)
+    model = MODELS.build(train_config_dict(cfg)["model"])
+    load_weights(model, run_dir / "best.safetensors")
+    frames = val_frames(config, CALIBRATION_FRAMES, workers=2)
+    t0 = time.perf_counter()
+    result = calibrate(model, frames, past_scans=cfg.eval.past_scans,
+                       progress=lambda line: print(f"[study] {run_dir.name} calibration {line}", flush=True))
+    report = {"source": str(run_dir / "best.safetensors"), "split": "val", **result.to_json(),
+              "seconds": round(time.perf_counter() - t0, 1)}
+    save_weights(model, run_dir / CALIBRATED, metadata={"calibration": json.dumps(report, sort_keys=True)})
+    write_text_atomic(run_dir / "calibration.json", json.dumps(report, indent=2) + "\n")
+    return report
+
+
 def evaluate_test(run_dir: Path) -> dict[str, Any]:
-    """The run's best-val weights on the test split (tp eval's JSON plus the training record), and under
-    "splits" the same on every split of `split_configs` (test included)."""
+    """The run's calibrated weights (CALIBRATED) on the test split (tp eval's JSON plus the training record),
+    and under "splits" the same on every split of `split_configs` (test included)."""
     from tp_plugin.models.weights import load_weights
     from tp_plugin.registries import DATASETS, MODELS, load_builtins
     from tp_plugin.train.config import train_config_dict, validate_train_config
@@ -272,7 +304,7 @@ def evaluate_test(run_dir: Path) -> dict[str, Any]:
     cfg = validate_train_config(json.loads((run_dir / "config.json").read_text()))
     resolved = train_config_dict(cfg)
     model = MODELS.build(resolved["model"])
-    load_weights(model, run_dir / "best.safetensors")
+    load_weights(model, run_dir / CALIBRATED)
     model.eval()
     splits: dict[str, Any] = {}
     for name, data in split_configs(resolved["train_data"]).items():
@@ -289,7 +321,7 @@ def evaluate_test(run_dir: Path) -> dict[str, Any]:
                           "data": data}
         splits[name] = result
         print(f"[study] {run_dir.name} on {name}: NDS {result['NDS']:.3f} mAP {result['mAP']:.3f}", flush=True)
-    result = {**splits["test"], "splits": splits}
+    result = {**splits["test"], "splits": splits, "weights": CALIBRATED}
     result["training"] = training_record(run_dir)
     return result
 
@@ -340,7 +372,10 @@ def ship(root: Path, directory: Path) -> int:
             if not (run_dir / "test.json").is_file():
                 print(f"[ship] {name}: {variant} has no test.json yet; skipped")
                 continue
-            src = run_dir / "best.safetensors"
+            src = run_dir / CALIBRATED
+            if test_weights(run_dir) != CALIBRATED:
+                raise SystemExit(f"[ship] {name}: {run_dir / 'test.json'} tests uncalibrated weights: "
+                                 f"run `study.py calibrate --only {variant}` first")
             if src.stat().st_size > MAX_SHIPPED_BYTES:
                 raise SystemExit(f"[ship] {src} is {src.stat().st_size / 1e6:.1f} MB, over the 10 MB limit")
             dst = directory / f"{name}.safetensors"
@@ -361,6 +396,36 @@ def ship(root: Path, directory: Path) -> int:
     order = [*SHIPPED, *(n for n in kept if n not in SHIPPED)]
     write_index(directory, [kept[n] for n in order if n in kept])
     print(f"[ship] wrote {directory / 'index.json'} ({len(kept)} entries)")
+    return 0
+
+
+def test_weights(run_dir: Path) -> str:
+    """The weights file a finished run's test.json evaluated (best.safetensors before calibration existed)."""
+    return str(json.loads((run_dir / "test.json").read_text()).get("weights", "best.safetensors"))
+
+
+def calibrate_variants(names: list[str], seeds: list[int] | None, root: Path) -> int:
+    """Calibrate finished variants whose test.json predates calibration, and test them again."""
+    for name in names:
+        v = BY_NAME[name]
+        for seed in seeds or v.seeds:
+            run_dir = root / v.run_name(seed)
+            test_file = run_dir / "test.json"
+            if not test_file.is_file():
+                print(f"[study] {run_dir.name}: not finished (no test.json); `run` calibrates it when it is")
+                continue
+            if test_weights(run_dir) == CALIBRATED:
+                print(f"[study] {run_dir.name}: calibrated and tested already")
+                continue
+            with run_lock(root, run_dir.name):
+                calibrate_run(run_dir)
+                old = json.loads(test_file.read_text())
+                result = evaluate_test(run_dir)
+                result["variant"] = old["variant"]
+                result["uncalibrated"] = {k: old[k] for k in ("NDS", "mAP", "mATE", "mASE", "mAOE")}
+                write_text_atomic(test_file, json.dumps(result, indent=2) + "\n")
+                print(f"[study] {run_dir.name}: calibrated, test NDS {result['NDS']:.3f} mAP {result['mAP']:.3f} "
+                      f"(uncalibrated {old['NDS']:.3f} / {old['mAP']:.3f})", flush=True)
     return 0
 
 
@@ -399,9 +464,12 @@ def main(argv: list[str] | None = None) -> int:
     p_rep.add_argument("--write-docs", type=Path, default=None)
     p_rep.add_argument("--hz", action="store_true", help="also time onnxruntime frames for the Hz column")
     sub.add_parser("list", help="the variants and their budgets")
+    p_cal = sub.add_parser("calibrate", help="calibrate finished variants tested before calibration, test again")
+    p_cal.add_argument("--only", nargs="+", choices=sorted(BY_NAME), required=True)
+    p_cal.add_argument("--seeds", nargs="+", type=int, default=None)
     p_ship = sub.add_parser("ship", help="copy the main variants' best weights into tp_plugin/pretrained/")
     p_ship.add_argument("--to", type=Path, default=ROOT / "tp_plugin" / "pretrained")
-    for p in (p_run, p_rep, p_ship):
+    for p in (p_run, p_rep, p_cal, p_ship):
         p.add_argument("--root", type=Path, default=ROOT / "runs" / "study-v2")
     args = parser.parse_args(argv)
     if args.command == "list":
@@ -411,6 +479,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.command == "ship":
         return ship(args.root, args.to)
+    if args.command == "calibrate":
+        return calibrate_variants(args.only, args.seeds, args.root)
     if args.command == "run":
         names = args.only or [v.name for v in VARIANTS]
         for name in names:

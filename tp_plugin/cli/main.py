@@ -22,6 +22,7 @@ COMMANDS = {
     "build": "build",
     "train": "train_cmd",
     "eval": "eval_cmd",
+    "calibrate": "calibrate_cmd",
     "viz": "viz",
     "export": "export_cmd",
     "run": "run_cmd",

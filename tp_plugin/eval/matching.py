@@ -115,6 +115,23 @@ def accumulate_thresholds(gt: GtClassBoxes, pred: PredClassBoxes, dist_ths: tupl
     return curves
 
 
+def match_outcomes(gt: GtClassBoxes, pred: PredClassBoxes, dist_th: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per prediction, as the AP curves see it at one threshold: (true positive, dropped).
+
+    Dropped predictions are the unmatched ones near an ignore box of their class (module docstring):
+    neither true nor false positives. Both arrays are (P,) bool in the predictions' own order.
+    """
+    if len(pred) == 0:
+        return np.zeros(0, dtype=bool), np.zeros(0, dtype=bool)
+    if not (~gt.ignore).any():
+        matched = np.full(len(pred), -1, dtype=np.int64)
+    else:
+        matched = _greedy_match(gt, pred, ranking(pred.score), (dist_th,))[0]
+    ignore_dist, in_ignore = _ignore_proximity(gt, pred)
+    is_tp = matched >= 0
+    return is_tp, ~is_tp & ((ignore_dist < dist_th) | in_ignore)
+
+
 def _curves(gt: GtClassBoxes, pred: PredClassBoxes, order: np.ndarray, matched: np.ndarray, npos: int) -> Curves:
     """The nuScenes curves from the kept predictions (by rank) and their matched GT (-1: none)."""
     gt_idx = matched[order]

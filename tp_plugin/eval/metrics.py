@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Literal, TypeVar, overload
+from typing import Literal, NamedTuple, TypeVar, overload
 
 import numpy as np
 from pydantic import ConfigDict, Field, model_validator
@@ -26,6 +26,7 @@ from tp_plugin.eval.matching import (
     PredClassBoxes,
     accumulate_thresholds,
     average_precision,
+    match_outcomes,
     tp_error,
 )
 
@@ -134,6 +135,31 @@ def evaluate(gt: Mapping[str, Boxes], pred: Mapping[str, Boxes],
               **{f"m{k}": v for k, v in devkit_tp.items()}}
     return EvalResult(nd_score(map_, tp, cfg.mean_ap_weight), map_, tp["ATE"], tp["ASE"], tp["AOE"],
                       classes, bins, devkit, len(frames), cfg)
+
+
+class Outcomes(NamedTuple):
+    """One class's predictions as the metrics score them at one distance threshold, and its objects."""
+
+    score: np.ndarray  # (P,) the scored predictions (those dropped near ignore boxes left out)
+    true: np.ndarray  # (P,) bool: matched to an object
+    objects: int  # care ground-truth boxes of the class in range
+
+
+def detection_outcomes(gt: Mapping[str, Boxes], pred: Mapping[str, Boxes], dist_th: float = 2.0,
+                       max_range: float = 250.0) -> list[Outcomes]:
+    """Per class id, the Outcomes of the predictions at `dist_th`.
+
+    The same frames, range filter and matching as `evaluate` (the TP-error threshold, 2 m, by
+    default); predictions the metrics drop near ignore boxes are left out.
+    """
+    frames = {name: i for i, name in enumerate(dict.fromkeys([*gt, *pred]))}
+    gt_all, pred_all = _flatten(gt, frames, is_pred=False), _flatten(pred, frames, is_pred=True)
+    out = []
+    for label in range(len(CLASS_NAMES)):
+        g, p = _in_range(gt_all[label], max_range), _in_range(pred_all[label], max_range)
+        is_tp, dropped = match_outcomes(g, p, dist_th)
+        out.append(Outcomes(p.score[~dropped], is_tp[~dropped], int((~g.ignore).sum())))
+    return out
 
 
 def _class_metrics(gt: GtClassBoxes, pred: PredClassBoxes, cfg: EvalSettings) -> ClassMetrics | None:

@@ -8,6 +8,7 @@ reads the ones it uses (TimePillars streams up to `past_scans` of them before th
 from __future__ import annotations
 
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -46,3 +47,24 @@ def _distinct_frames(cache: FrameSource, n: int, scans: int) -> Iterator[Frame]:
         if frame.frame_id not in seen:
             seen.add(frame.frame_id)
             yield frame
+
+
+def val_frames(config: dict[str, Any], count: int, workers: int = 0) -> list[Frame]:
+    """The first `count` val keyframes of a training config (a run's config.json), each with its 1 + num_past
+    scans, read as the trainer's periodic evaluation reads them: through the render cache (the config's
+    `data.cache_dir`, else TP_CACHE_DIR or ~/.cache), which a finished run has already filled."""
+    from tp_plugin.registries import DATASETS, load_builtins
+
+    from .config import train_config_dict, validate_train_config
+    from .frames import frame_source
+    from .trainer import default_cache_dir
+
+    load_builtins()
+    cfg = validate_train_config(config)
+    data = train_config_dict(cfg)["val_data"]
+    dataset = DATASETS.build({**data, "num_frames": max(count, int(data.get("num_frames", 0)))})
+    source = frame_source(dataset, Path(cfg.data.cache_dir) if cfg.data.cache_dir else default_cache_dir(),
+                          cfg.data.cache_margin)
+    scans = 1 + dataset.settings.num_past
+    source.warm(range(count), scans, workers=workers)
+    return list(_distinct_frames(source, count, scans))

@@ -184,3 +184,16 @@ def test_tp_calibrate_bad_input_is_one_line(argv: list[str], message: str, tmp_p
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert message in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+
+
+@pytest.mark.parametrize("name", ["pointpillars", "mf_pointpillars", "timepillars"])
+def test_every_detector_has_the_one_class_conv_calibration_folds_into(name: str) -> None:
+    from tp_plugin import registries
+    from tp_plugin.eval.calibration import class_conv
+
+    registries.load_builtins()
+    model = registries.MODELS.build(registries.MODELS.preset_config(name, "tiny"))
+    conv = class_conv(model)
+    assert conv.out_channels == 1 + len(CLASS_NAMES) and conv.kernel_size == (1, 1)
+    with pytest.raises(ValueError, match="one AnchorFreeHead, found 0"):
+        class_conv(torch.nn.Sequential(torch.nn.Conv2d(2, 4, 1)))

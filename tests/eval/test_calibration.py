@@ -197,3 +197,10 @@ def test_every_detector_has_the_one_class_conv_calibration_folds_into(name: str)
     assert conv.out_channels == 1 + len(CLASS_NAMES) and conv.kernel_size == (1, 1)
     with pytest.raises(ValueError, match="one AnchorFreeHead, found 0"):
         class_conv(torch.nn.Sequential(torch.nn.Conv2d(2, 4, 1)))
+
+
+def test_the_cli_default_rounds_are_the_librarys() -> None:
+    from tp_plugin.cli import calibrate_cmd
+    from tp_plugin.eval import calibration
+
+    assert calibrate_cmd.ROUNDS == calibration.ROUNDS

@@ -16,6 +16,7 @@ from typing import Any
 from .errors import CLIError, check_output
 
 DEFAULT_PAST_SCANS = 10
+ROUNDS = 3  # tp_plugin.eval.calibration.ROUNDS (not imported: `tp calibrate --help` stays free of torch)
 
 
 def register(sub: Any) -> None:
@@ -41,7 +42,7 @@ def register(sub: Any) -> None:
     p.add_argument("--past-scans", type=int, default=DEFAULT_PAST_SCANS, metavar="K",
                    help="past scans a recurrent model streams before each keyframe (default 10; a RUN_DIR: its "
                         "eval.past_scans)")
-    p.add_argument("--rounds", type=int, default=3, metavar="R", help="fit-and-fold rounds (default 3)")
+    p.add_argument("--rounds", type=int, default=ROUNDS, metavar="R", help=f"fit-and-fold rounds (default {ROUNDS})")
     p.add_argument("--floor", type=float, default=0.05, metavar="S", help="lowest score fitted on (default 0.05)")
     p.add_argument("--out", type=Path, metavar="OUT.safetensors",
                    help="calibrated weights (default RUN_DIR/calibrated.safetensors)")

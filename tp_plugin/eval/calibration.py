@@ -36,6 +36,10 @@ from tp_plugin.data.types import CLASS_NAMES, Frame
 if TYPE_CHECKING:
     from tp_plugin.eval.metrics import Outcomes
 
+ROUNDS = 3
+"""Fit-and-fold rounds by default: the third moved the study's maps by a ~ 1.05, b ~ -0.04 (Vehicle), -0.2 to
+-0.5 (the small classes); a fourth changes little."""
+
 MIN_OUTCOMES = 5
 """A class is calibrated only with at least this many true and this many false positives."""
 
@@ -146,7 +150,7 @@ def reliability(name: str, scores: np.ndarray, true: np.ndarray, objects: int = 
 
 
 def calibrate(model: Any, frames: Iterable[Frame], *, past_scans: int = 10, floor: float = 0.05,
-              rounds: int = 2, dist_th: float = 2.0, device: str | torch.device = "cpu",
+              rounds: int = ROUNDS, dist_th: float = 2.0, device: str | torch.device = "cpu",
               progress: Callable[[str], None] | None = None) -> CalibrationResult:
     """Fit per-class Platt maps on annotated frames and fold them into the model's class conv (module docstring).
 

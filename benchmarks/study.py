@@ -283,7 +283,7 @@ def calibrate_run(run_dir: Path) -> dict[str, Any]:
     t0 = time.perf_counter()
     result = calibrate(model, frames, past_scans=cfg.eval.past_scans,
                        progress=lambda line: print(f"[study] {run_dir.name} calibration {line}", flush=True))
-    report = {"source": str(run_dir / "best.safetensors"), "split": "val", **result.to_json(),
+    report = {"source": f"{run_dir.name}/best.safetensors", "split": "val", **result.to_json(),
               "seconds": round(time.perf_counter() - t0, 1)}
     save_weights(model, run_dir / CALIBRATED, metadata={"calibration": json.dumps(report, sort_keys=True)})
     write_text_atomic(run_dir / "calibration.json", json.dumps(report, indent=2) + "\n")
@@ -376,6 +376,9 @@ def ship(root: Path, directory: Path) -> int:
             if test_weights(run_dir) != CALIBRATED:
                 raise SystemExit(f"[ship] {name}: {run_dir / 'test.json'} tests uncalibrated weights: "
                                  f"run `study.py calibrate --only {variant}` first")
+            if not src.is_file():
+                raise SystemExit(f"[ship] {name}: {run_dir / 'test.json'} tested {CALIBRATED}, which is missing: "
+                                 f"delete test.json, run `study.py run --only {variant}` to calibrate and test again")
             if src.stat().st_size > MAX_SHIPPED_BYTES:
                 raise SystemExit(f"[ship] {src} is {src.stat().st_size / 1e6:.1f} MB, over the 10 MB limit")
             dst = directory / f"{name}.safetensors"
@@ -414,10 +417,10 @@ def calibrate_variants(names: list[str], seeds: list[int] | None, root: Path) ->
             if not test_file.is_file():
                 print(f"[study] {run_dir.name}: not finished (no test.json); `run` calibrates it when it is")
                 continue
-            if test_weights(run_dir) == CALIBRATED:
-                print(f"[study] {run_dir.name}: calibrated and tested already")
-                continue
             with run_lock(root, run_dir.name):
+                if test_weights(run_dir) == CALIBRATED:  # read under the lock: another process may have done it
+                    print(f"[study] {run_dir.name}: calibrated and tested already")
+                    continue
                 calibrate_run(run_dir)
                 old = json.loads(test_file.read_text())
                 result = evaluate_test(run_dir)

@@ -177,10 +177,14 @@ def test_tp_calibrate_run_dir_reads_the_runs_config_and_val_frames(tmp_path: Pat
     (["calibrate", "RUN"], "no config.json"),
     (["calibrate", "RUN", "--floor", "1.5"], "--floor must be in (0, 1)"),
     (["calibrate", "RUN", "--rounds", "0"], "--rounds must be >= 1"),
+    (["calibrate", "--weights", "pointpillars-lite-120m-synth-v1", "--data", "synthetic", "--out", "W.json"],
+     "--json and --out are the same file"),
+    (["calibrate", "--weights", "pointpillars-lite-120m-synth-v1", "--data", "synthetic", "--out", "W.safetensors",
+      "--device", "nosuch"], "--device: unknown torch device"),
 ])
 def test_tp_calibrate_bad_input_is_one_line(argv: list[str], message: str, tmp_path: Path,
                                             capsys: pytest.CaptureFixture[str]) -> None:
-    argv = [str(tmp_path / "run") if a == "RUN" else a for a in argv]
+    argv = [str(tmp_path / "run") if a == "RUN" else str(tmp_path / a) if a.startswith("W.") else a for a in argv]
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert message in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
@@ -204,3 +208,19 @@ def test_the_cli_default_rounds_are_the_librarys() -> None:
     from tp_plugin.eval import calibration
 
     assert calibrate_cmd.ROUNDS == calibration.ROUNDS
+
+
+def test_platt_fit_converges_on_saturated_over_confident_scores() -> None:
+    """Scores near 1 but mostly false (what calibration exists to fix): plain Newton from (1, 0) diverged here."""
+    rng = np.random.default_rng(1)
+    z = np.full(400, 13.8)
+    y = rng.random(400) < 0.05
+    a, b = platt_fit(z, y)
+    q = 1 / (1 + np.exp(-(a * 13.8 + b)))
+    assert abs(q - y.mean()) < 0.01
+    z = np.concatenate([rng.uniform(3.0, 14.0, 1000), rng.normal(-2.0, 1.0, 1000)])
+    y = rng.random(2000) < 0.1
+    a, b = platt_fit(z, y)
+    assert np.isfinite([a, b]).all() and abs(a) < 1.0
+    best = _log_loss(a, b, z, y)
+    assert best <= _log_loss(1.0, 0.0, z, y) and best <= _log_loss(0.0, np.log(y.mean() / (1 - y.mean())), z, y) + 1e-9

@@ -63,8 +63,11 @@ def run(args: argparse.Namespace) -> int:
     else:
         _check_flag_args(args)
     args.json = args.json or args.out.with_suffix(".json")
+    if args.json.resolve() == args.out.resolve():
+        raise CLIError(f"--json and --out are the same file ({args.out}): the report would overwrite the weights")
     check_output(args.out, "--out")
     check_output(args.json, "--json")
+    _check_device(args.device)
     model, frames, source = _from_run(args) if args.run_dir is not None else _from_flags(args)
     print(f"calibrating {source} on {len(frames)} annotated frame(s) ...", file=sys.stderr)
     from tp_plugin.atomic import write_text_atomic
@@ -76,8 +79,11 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise CLIError(str(exc)) from None
     report = {"source": source, **result.to_json()}
-    save_weights(model, args.out, metadata={"calibration": json.dumps(report, sort_keys=True)})
-    write_text_atomic(args.json, json.dumps(report, indent=2) + "\n")
+    try:
+        save_weights(model, args.out, metadata={"calibration": json.dumps(report, sort_keys=True)})
+        write_text_atomic(args.json, json.dumps(report, indent=2) + "\n")
+    except OSError as exc:
+        raise CLIError(f"cannot write {exc.filename or args.out} ({exc.strerror or exc})") from None
     print(format_result(result))
     print(f"wrote {args.out}")
     print(f"wrote {args.json}")
@@ -97,6 +103,17 @@ def format_result(result: Any) -> str:
 
 def _pair(n0: int, t0: int, n1: int, t1: int) -> str:
     return f"{n0} ({t0}) -> {n1} ({t1})"
+
+
+def _check_device(name: str) -> None:
+    import torch
+
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        raise CLIError(f"--device: unknown torch device {name!r}") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise CLIError("--device cuda: no CUDA device is available")
 
 
 def _check_run_args(args: argparse.Namespace) -> None:
@@ -133,7 +150,9 @@ def _from_run(args: argparse.Namespace) -> tuple[Any, list[Any], str]:
             or not isinstance(config.get("val_data"), dict):
         raise CLIError(f"{config_path}: a training config with 'model' and 'val_data' objects is needed")
     if args.past_scans == DEFAULT_PAST_SCANS:  # the run's own evaluation setting unless given
-        args.past_scans = int(config.get("eval", {}).get("past_scans", DEFAULT_PAST_SCANS))
+        evaluation = config.get("eval")
+        if isinstance(evaluation, dict) and isinstance(evaluation.get("past_scans"), int):
+            args.past_scans = evaluation["past_scans"]
     from registry import ConfigError, RegistryError
     from tp_plugin import registries
     from tp_plugin.models.weights import CheckpointError, load_weights
@@ -147,7 +166,7 @@ def _from_run(args: argparse.Namespace) -> tuple[Any, list[Any], str]:
         model = registries.MODELS.build(config["model"])
         load_weights(model, best)
         frames = val_frames(config, args.frames)
-    except (RegistryError, ConfigError, TrainError, ValueError) as exc:
+    except (RegistryError, ConfigError, TrainError, ValueError, TypeError) as exc:
         raise CLIError(f"{config_path}: {_first_error(exc)}") from None
     except CheckpointError as exc:
         raise CLIError(str(exc)) from None

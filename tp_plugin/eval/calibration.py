@@ -82,10 +82,13 @@ class CalibrationResult(NamedTuple):
                             for c, b, a in zip(self.classes, self.before, self.after, strict=True)}}
 
 
-def platt_fit(z: np.ndarray, y: np.ndarray, l2: float = 1e-4, iterations: int = 50) -> tuple[float, float]:
-    """(a, b) of the logistic regression P(y | z) = sigmoid(a z + b), by Newton's method.
+def platt_fit(z: np.ndarray, y: np.ndarray, l2: float = 1e-4, iterations: int = 100) -> tuple[float, float]:
+    """(a, b) of the logistic regression P(y | z) = sigmoid(a z + b): damped Newton on the log loss.
 
-    A small ridge `l2` on a and b keeps separable data finite. ValueError when y is all one value.
+    A small ridge `l2` (times the count) on a and b keeps separable data finite. It starts from the better
+    of the identity map (1, 0) and the constant (0, logit(mean y)), and halves each Newton step until the
+    loss falls, so saturated inputs (every score near 1, most of them false) converge too. ValueError when
+    y is all one value, or when the fit does not converge to finite numbers.
     """
     z = np.asarray(z, dtype=np.float64).reshape(-1)
     y = np.asarray(y, dtype=np.float64).reshape(-1)
@@ -94,15 +97,36 @@ def platt_fit(z: np.ndarray, y: np.ndarray, l2: float = 1e-4, iterations: int = 
     if not 0 < y.sum() < len(y):
         raise ValueError("platt_fit needs both true and false outcomes")
     x = np.stack([z, np.ones_like(z)], axis=1)
-    w = np.array([1.0, 0.0])
+    ridge = l2 * len(y)
+
+    def loss(w: np.ndarray) -> float:
+        t = x @ w  # log(1 + e^t) - y t, stably
+        return float(np.sum(np.logaddexp(0.0, t) - y * t) + 0.5 * ridge * (w @ w))
+
+    mean = y.mean()
+    starts = [np.array([1.0, 0.0]), np.array([0.0, np.log(mean / (1 - mean))])]
+    w = min(starts, key=loss)
+    current = loss(w)
     for _ in range(iterations):
         q = _sigmoid(x @ w)
-        grad = x.T @ (q - y) + l2 * len(y) * w
-        hess = (x * (q * (1 - q))[:, None]).T @ x + l2 * len(y) * np.eye(2)
+        grad = x.T @ (q - y) + ridge * w
+        hess = (x * (q * (1 - q))[:, None]).T @ x + ridge * np.eye(2)
         step = np.linalg.solve(hess, grad)
-        w = w - step
-        if np.abs(step).max() < 1e-10:
+        scale = 1.0
+        while scale > 1e-8:
+            trial = w - scale * step
+            value = loss(trial)
+            if value <= current:
+                break
+            scale *= 0.5
+        else:
+            break  # no descent along Newton's direction: at the minimum to rounding
+        w, current = trial, value
+        if np.abs(scale * step).max() < 1e-10:
             break
+    grad = x.T @ (_sigmoid(x @ w) - y) + ridge * w
+    if not np.isfinite(w).all() or np.abs(grad).max() > 1e-6 * len(y):
+        raise ValueError(f"platt_fit did not converge (a, b = {w.tolist()}, gradient {grad.tolist()})")
     return float(w[0]), float(w[1])
 
 

@@ -62,7 +62,7 @@ def val_frames(config: dict[str, Any], count: int, workers: int = 0) -> list[Fra
     load_builtins()
     cfg = validate_train_config(config)
     data = train_config_dict(cfg)["val_data"]
-    dataset = DATASETS.build({**data, "num_frames": max(count, int(data.get("num_frames", 0)))})
+    dataset = DATASETS.build({**data, "num_frames": max(count, int(data.get("num_frames") or 0))})
     source = frame_source(dataset, Path(cfg.data.cache_dir) if cfg.data.cache_dir else default_cache_dir(),
                           cfg.data.cache_margin)
     scans = 1 + dataset.settings.num_past

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import CLIError, check_output
+from .eval_cmd import check_device
 
 DEFAULT_PAST_SCANS = 10
 ROUNDS = 3  # tp_plugin.eval.calibration.ROUNDS (not imported: `tp calibrate --help` stays free of torch)
@@ -67,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
         raise CLIError(f"--json and --out are the same file ({args.out}): the report would overwrite the weights")
     check_output(args.out, "--out")
     check_output(args.json, "--json")
-    _check_device(args.device)
+    check_device(args.device)
     model, frames, source = _from_run(args) if args.run_dir is not None else _from_flags(args)
     print(f"calibrating {source} on {len(frames)} annotated frame(s) ...", file=sys.stderr)
     from tp_plugin.atomic import write_text_atomic
@@ -103,17 +104,6 @@ def format_result(result: Any) -> str:
 
 def _pair(n0: int, t0: int, n1: int, t1: int) -> str:
     return f"{n0} ({t0}) -> {n1} ({t1})"
-
-
-def _check_device(name: str) -> None:
-    import torch
-
-    try:
-        device = torch.device(name)
-    except RuntimeError:
-        raise CLIError(f"--device: unknown torch device {name!r}") from None
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise CLIError("--device cuda: no CUDA device is available")
 
 
 def _check_run_args(args: argparse.Namespace) -> None:
@@ -174,22 +164,10 @@ def _from_run(args: argparse.Namespace) -> tuple[Any, list[Any], str]:
 
 
 def _from_flags(args: argparse.Namespace) -> tuple[Any, list[Any], str]:
-    from tp_plugin.models.weights import CheckpointError, load_weights
+    from .eval_cmd import _build_dataset, load_model, readable_frames
 
-    from .eval_cmd import _build_dataset, _build_model, readable_frames
-
-    if args.weights is not None:
-        from .weights_cmd import build, resolve
-
-        entry = resolve(args.weights, args.model, args.preset)
-        args.model, args.preset = entry.model, entry.preset
-        model, source = build(entry), f"weights {args.weights}"
-    else:
-        model, source = _build_model(args), f"{args.checkpoint}"
-        try:
-            load_weights(model, args.checkpoint)
-        except CheckpointError as exc:
-            raise CLIError(str(exc)) from None
+    model = load_model(args, "tp calibrate")
+    source = f"weights {args.weights}" if args.weights is not None else f"{args.checkpoint}"
     dataset = _build_dataset(args, model)
     count = min(args.frames, len(dataset))
     skipped: list[str] = []

@@ -121,11 +121,9 @@ def _read_files(args: argparse.Namespace) -> tuple[dict, dict]:
 
 
 def _run_model(args: argparse.Namespace) -> tuple[dict, dict]:
-    import torch  # heavy: only for the model mode
 
-    from tp_plugin.eval.inference import predict_frames, supports_inference
+    from tp_plugin.eval.inference import predict_frames
     from tp_plugin.eval.jsonl import write_boxes_jsonl
-    from tp_plugin.models.weights import CheckpointError, load_weights
     from tp_plugin.postprocess.pipeline import PostprocessConfig
 
     clash = [f"--{a}" for a in FILE_ARGS if getattr(args, a) is not None]
@@ -149,28 +147,8 @@ def _run_model(args: argparse.Namespace) -> tuple[dict, dict]:
                                  max_candidates=args.max_candidates, top_k=args.top_k)
     except ValueError as exc:
         raise CLIError(f"post-processing options: {_first_error(exc)}") from None
-    try:
-        device = torch.device(args.device)
-    except RuntimeError:
-        raise CLIError(f"--device: unknown torch device {args.device!r}") from None
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise CLIError("--device cuda: no CUDA device is available")
-
-    if args.weights is not None:
-        from .weights_cmd import build, resolve
-
-        entry = resolve(args.weights, args.model, args.preset)
-        args.model, args.preset = entry.model, entry.preset
-        model = build(entry)
-    else:
-        model = _build_model(args)
-    if not supports_inference(model):
-        raise CLIError(f"model {args.model!r} does not implement the detector contract: tp eval cannot run it")
-    if args.weights is None:
-        try:
-            load_weights(model, args.checkpoint)
-        except CheckpointError as exc:
-            raise CLIError(str(exc)) from None
+    device = check_device(args.device)
+    model = load_model(args, "tp eval")
     dataset = _build_dataset(args, model)
     count = min(args.frames, len(dataset))
     print(f"running {args.model}{'/' + args.preset if args.preset else ''} on {count} {args.data} "
@@ -194,6 +172,43 @@ def _run_model(args: argparse.Namespace) -> tuple[dict, dict]:
     for target in saved:  # both files are written before either line is printed
         print(f"wrote {target}")
     return gt, pred
+
+
+def check_device(name: str) -> Any:
+    """The torch device `name` (a `--device` value); CLIError when unknown or CUDA is not available."""
+    import torch
+
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        raise CLIError(f"--device: unknown torch device {name!r}") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise CLIError("--device cuda: no CUDA device is available")
+    return device
+
+
+def load_model(args: argparse.Namespace, command: str) -> Any:
+    """The model of `--weights NAME` (its model and preset filled into args), or of `--model [--preset]` with
+    `--checkpoint` loaded; CLIError when it fails or the model is not a detector `command` can run."""
+    from tp_plugin.eval.inference import supports_inference
+    from tp_plugin.models.weights import CheckpointError, load_weights
+
+    if args.weights is not None:
+        from .weights_cmd import build, resolve
+
+        entry = resolve(args.weights, args.model, args.preset)
+        args.model, args.preset = entry.model, entry.preset
+        model = build(entry)
+    else:
+        model = _build_model(args)
+    if not supports_inference(model):
+        raise CLIError(f"model {args.model!r} does not implement the detector contract: {command} cannot run it")
+    if args.weights is None:
+        try:
+            load_weights(model, args.checkpoint)
+        except CheckpointError as exc:
+            raise CLIError(str(exc)) from None
+    return model
 
 
 def _build_model(args: argparse.Namespace) -> Any:

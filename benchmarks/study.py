@@ -38,6 +38,7 @@ if str(ROOT) not in sys.path:  # run as a script from a checkout
     sys.path.insert(0, str(ROOT))
 
 from tp_plugin.atomic import write_text_atomic  # noqa: E402
+from tp_plugin.train.calibrate import CALIBRATED  # noqa: E402
 
 TEST_FRAMES = 100
 """Test keyframes (split "test", world seed 0): scene ids disjoint from train and val."""
@@ -260,33 +261,19 @@ def split_configs(train_data: dict[str, Any]) -> dict[str, dict[str, Any]]:
     return {"test": test, "heldout_sensor": {**test, "sensors": [{"preset": HELDOUT_SENSOR}]}, "v1_world": v1}
 
 
-CALIBRATED = "calibrated.safetensors"
-"""The run's best-val weights with their class scores calibrated on the val split: what is tested and shipped."""
+# CALIBRATED: the run's best-val weights with their class scores calibrated on the val split, what is tested
+# and shipped (tp_plugin.train.calibrate, imported with write_text_atomic above).
 CALIBRATION_FRAMES = 60
 
 
 def calibrate_run(run_dir: Path) -> dict[str, Any]:
-    """Calibrate the run's best-val weights on its val split (tp_plugin.eval.calibration, as `tp calibrate
-    RUN_DIR` does, reading the val frames from the render cache) into CALIBRATED and calibration.json."""
-    from tp_plugin.eval.calibration import calibrate
-    from tp_plugin.models.weights import load_weights, save_weights
-    from tp_plugin.registries import MODELS, load_builtins
-    from tp_plugin.train.config import train_config_dict, validate_train_config
-    from tp_plugin.train.evaluate import val_frames
+    """Calibrate the run's best-val weights on its val split (`tp calibrate RUN_DIR`'s function) into
+    CALIBRATED and calibration.json; the report names the weights relative to the study folder."""
+    from tp_plugin.train.calibrate import calibrate_run as calibrate_run_dir
 
-    load_builtins()
-    config = json.loads((run_dir / "config.json").read_text())
-    cfg = validate_train_config(config)
-    model = MODELS.build(train_config_dict(cfg)["model"])
-    load_weights(model, run_dir / "best.safetensors")
-    frames = val_frames(config, CALIBRATION_FRAMES, workers=2)
-    t0 = time.perf_counter()
-    result = calibrate(model, frames, past_scans=cfg.eval.past_scans,
-                       progress=lambda line: print(f"[study] {run_dir.name} calibration {line}", flush=True))
-    report = {"source": f"{run_dir.name}/best.safetensors", "split": "val", **result.to_json(),
-              "seconds": round(time.perf_counter() - t0, 1)}
-    save_weights(model, run_dir / CALIBRATED, metadata={"calibration": json.dumps(report, sort_keys=True)})
-    write_text_atomic(run_dir / "calibration.json", json.dumps(report, indent=2) + "\n")
+    report, _ = calibrate_run_dir(
+        run_dir, frames=CALIBRATION_FRAMES, workers=2, source=f"{run_dir.name}/best.safetensors",
+        progress=lambda line: print(f"[study] {run_dir.name} calibration {line}", flush=True))
     return report
 
 

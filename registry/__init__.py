@@ -15,6 +15,7 @@ from .errors import (
     PluginLoadError,
     RegistryError,
     UnknownEntryError,
+    first_error,
 )
 from .plugins import PluginInfo
 from .registry import Entry, LazyBuilder, Listed, Registry
@@ -39,6 +40,7 @@ __all__ = [
     "RegistryError",
     "UnknownEntryError",
     "deep_merge",
+    "first_error",
     "to_dict",
 ]
 

@@ -56,3 +56,17 @@ def suggest(word: str, options: Iterable[str]) -> str:
     """' (did you mean 'x'?)' for the closest option, or an empty string."""
     close = difflib.get_close_matches(word, list(options), n=1, cutoff=0.5)
     return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def first_error(exc: BaseException) -> str:
+    """A one-line message for any error: pydantic's validation errors (many lines) give their first issue."""
+    errors = getattr(exc, "errors", None)
+    if callable(errors):
+        try:
+            first = errors()[0]
+            where = ".".join(str(p) for p in first.get("loc", ()))
+            msg = str(first["msg"]).removeprefix("Value error, ")
+            return f"{where}: {msg}" if where else msg
+        except (KeyError, IndexError, TypeError):  # fall back to the text
+            pass
+    return " ".join(str(exc).split())

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -224,3 +225,27 @@ def test_platt_fit_converges_on_saturated_over_confident_scores() -> None:
     assert np.isfinite([a, b]).all() and abs(a) < 1.0
     best = _log_loss(a, b, z, y)
     assert best <= _log_loss(1.0, 0.0, z, y) and best <= _log_loss(0.0, np.log(y.mean() / (1 - y.mean())), z, y) + 1e-9
+
+
+@pytest.mark.parametrize(("config", "message"), [
+    ("{not json", "config.json: cannot read it"),
+    ('{"model": {"type": "pointpillars"}}', "a training config with 'model' and 'val_data' objects is needed"),
+    ('{"model": {"type": "pointpilars"}, "val_data": {"type": "synthetic"}}', "did you mean 'pointpillars'"),
+])
+def test_a_run_folder_that_cannot_be_calibrated_is_one_line(config: str, message: str, tmp_path: Path,
+                                                             capsys: pytest.CaptureFixture[str]) -> None:
+    """The library (tp_plugin.train.calibrate, the study's path) and `tp calibrate RUN_DIR` refuse alike."""
+    from tp_plugin.train.calibrate import RunFolderError, load_run
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "best.safetensors").write_bytes(b"")
+    with pytest.raises(RunFolderError, match=r"no config\.json"):
+        load_run(run, 1)
+    (run / "config.json").write_text(config)
+    with pytest.raises(RunFolderError, match=re.escape(message)) as caught:
+        load_run(run, 1)
+    assert "\n" not in str(caught.value)
+    assert main(["calibrate", str(run)]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1

@@ -129,7 +129,7 @@ def test_shipped_weights_configs_validate():
     from tp_plugin.pretrained_index import read_index
 
     entries = read_index()
-    assert len(entries) == 3
+    assert len(entries) >= 3  # the three v1 weights and the v2 ones (tests/models/test_pretrained.py pins them)
     for entry in entries:
         preset = MODELS.validate({"type": entry.model, **MODELS.preset_config(entry.model, entry.preset)})
         assert MODELS.validate(entry.train_config["model"]) == preset, entry.name

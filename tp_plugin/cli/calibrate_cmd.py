@@ -8,10 +8,11 @@ with `--data` calibrates any weights on a registered dataset. The method: tp_plu
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 from typing import Any
+
+from tp_plugin.train.calibrate import CALIBRATED, REPORT, RunFolderError, check_run_folder
 
 from .errors import CLIError, check_output
 from .eval_cmd import check_device
@@ -69,22 +70,7 @@ def run(args: argparse.Namespace) -> int:
     check_output(args.out, "--out")
     check_output(args.json, "--json")
     check_device(args.device)
-    model, frames, source = _from_run(args) if args.run_dir is not None else _from_flags(args)
-    print(f"calibrating {source} on {len(frames)} annotated frame(s) ...", file=sys.stderr)
-    from tp_plugin.atomic import write_text_atomic
-    from tp_plugin.eval.calibration import calibrate
-    from tp_plugin.models.weights import save_weights
-    try:
-        result = calibrate(model, frames, past_scans=args.past_scans, floor=args.floor, rounds=args.rounds,
-                           device=args.device, progress=lambda line: print(line, file=sys.stderr))
-    except ValueError as exc:
-        raise CLIError(str(exc)) from None
-    report = {"source": source, **result.to_json()}
-    try:
-        save_weights(model, args.out, metadata={"calibration": json.dumps(report, sort_keys=True)})
-        write_text_atomic(args.json, json.dumps(report, indent=2) + "\n")
-    except OSError as exc:
-        raise CLIError(f"cannot write {exc.filename or args.out} ({exc.strerror or exc})") from None
+    result = _calibrate_run_dir(args) if args.run_dir is not None else _calibrate_flags(args)
     print(format_result(result))
     print(f"wrote {args.out}")
     print(f"wrote {args.json}")
@@ -112,11 +98,12 @@ def _check_run_args(args: argparse.Namespace) -> None:
                                                    "root") if getattr(args, a) is not None]
     if clash:
         raise CLIError(f"RUN_DIR brings its own model and data: drop {', '.join(clash)}")
-    for name in ("config.json", "best.safetensors"):
-        if not (args.run_dir / name).is_file():
-            raise CLIError(f"{args.run_dir}: no {name} (not a finished tp train run folder?)")
-    args.out = args.out or args.run_dir / "calibrated.safetensors"
-    args.json = args.json or args.run_dir / "calibration.json"
+    try:
+        check_run_folder(args.run_dir)
+    except RunFolderError as exc:
+        raise CLIError(str(exc)) from None
+    args.out = args.out or args.run_dir / CALIBRATED
+    args.json = args.json or args.run_dir / REPORT
 
 
 def _check_flag_args(args: argparse.Namespace) -> None:
@@ -129,38 +116,37 @@ def _check_flag_args(args: argparse.Namespace) -> None:
         raise CLIError("give --out OUT.safetensors (RUN_DIR/calibrated.safetensors is the default only for a RUN_DIR)")
 
 
-def _from_run(args: argparse.Namespace) -> tuple[Any, list[Any], str]:
-    run_dir = args.run_dir
-    config_path, best = run_dir / "config.json", run_dir / "best.safetensors"
-    try:
-        config = json.loads(config_path.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as exc:
-        raise CLIError(f"{config_path}: cannot read it ({exc})") from None
-    if not isinstance(config, dict) or not isinstance(config.get("model"), dict) \
-            or not isinstance(config.get("val_data"), dict):
-        raise CLIError(f"{config_path}: a training config with 'model' and 'val_data' objects is needed")
-    if args.past_scans == DEFAULT_PAST_SCANS:  # the run's own evaluation setting unless given
-        evaluation = config.get("eval")
-        if isinstance(evaluation, dict) and isinstance(evaluation.get("past_scans"), int):
-            args.past_scans = evaluation["past_scans"]
-    from registry import ConfigError, RegistryError
-    from tp_plugin import registries
-    from tp_plugin.models.weights import CheckpointError, load_weights
-    from tp_plugin.train.evaluate import val_frames
-    from tp_plugin.train.trainer import TrainError
+def _calibrate_run_dir(args: argparse.Namespace) -> Any:
+    from tp_plugin.train.calibrate import calibrate_run
 
-    from .eval_cmd import _first_error
-
-    registries.load_builtins()
     try:
-        model = registries.MODELS.build(config["model"])
-        load_weights(model, best)
-        frames = val_frames(config, args.frames)
-    except (RegistryError, ConfigError, TrainError, ValueError, TypeError) as exc:
-        raise CLIError(f"{config_path}: {_first_error(exc)}") from None
-    except CheckpointError as exc:
+        _, result = calibrate_run(args.run_dir, frames=args.frames, floor=args.floor, rounds=args.rounds,
+                                  device=args.device, out=args.out, report_path=args.json,
+                                  past_scans=None if args.past_scans == DEFAULT_PAST_SCANS else args.past_scans,
+                                  progress=lambda line: print(line, file=sys.stderr))
+    except ValueError as exc:  # a RunFolderError, or a model these frames cannot calibrate
         raise CLIError(str(exc)) from None
-    return model, frames, f"{best}"
+    except OSError as exc:
+        raise CLIError(f"cannot write {exc.filename or args.out} ({exc.strerror or exc})") from None
+    return result
+
+
+def _calibrate_flags(args: argparse.Namespace) -> Any:
+    from tp_plugin.eval.calibration import calibrate, save_calibrated
+
+    model, frames, source = _from_flags(args)
+    print(f"calibrating {source} on {len(frames)} annotated frame(s) ...", file=sys.stderr)
+    try:
+        result = calibrate(model, frames, past_scans=args.past_scans, floor=args.floor, rounds=args.rounds,
+                           device=args.device, progress=lambda line: print(line, file=sys.stderr))
+    except ValueError as exc:
+        raise CLIError(str(exc)) from None
+    report = {"source": source, "split": args.split, **result.to_json()}
+    try:
+        save_calibrated(model, report, args.out, args.json)
+    except OSError as exc:
+        raise CLIError(f"cannot write {exc.filename or args.out} ({exc.strerror or exc})") from None
+    return result
 
 
 def _from_flags(args: argparse.Namespace) -> tuple[Any, list[Any], str]:

@@ -12,6 +12,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from registry import first_error
 from tp_plugin.cli.errors import CLIError, check_output
 
 FILE_ARGS = ("gt", "pred")
@@ -146,7 +147,7 @@ def _run_model(args: argparse.Namespace) -> tuple[dict, dict]:
                                  else args.score_threshold[0], iou_threshold=args.iou_threshold,
                                  max_candidates=args.max_candidates, top_k=args.top_k)
     except ValueError as exc:
-        raise CLIError(f"post-processing options: {_first_error(exc)}") from None
+        raise CLIError(f"post-processing options: {first_error(exc)}") from None
     device = check_device(args.device)
     model = load_model(args, "tp eval")
     dataset = _build_dataset(args, model)
@@ -225,7 +226,7 @@ def _build_model(args: argparse.Namespace) -> Any:
         cfg = reg.preset_config(args.model, args.preset) if args.preset else reg.default_config(args.model)
         return reg.build(cfg)
     except (RegistryError, ConfigError) as exc:
-        raise CLIError(_first_error(exc)) from None
+        raise CLIError(first_error(exc)) from None
 
 
 def _build_dataset(args: argparse.Namespace, model: Any) -> Any:
@@ -246,7 +247,7 @@ def _build_dataset(args: argparse.Namespace, model: Any) -> Any:
         cfg.update({k: v for k, v in overrides.items() if k in cfg})
         return reg.build(cfg)
     except (RegistryError, ConfigError) as exc:
-        raise CLIError(_first_error(exc)) from None
+        raise CLIError(first_error(exc)) from None
 
 
 def readable_frames(dataset: Any, count: int, skipped: list[str]) -> Iterator[Any]:
@@ -260,16 +261,3 @@ def readable_frames(dataset: Any, count: int, skipped: list[str]) -> Iterator[An
         except FrameError as exc:
             skipped.append(str(exc))
 
-
-def _first_error(exc: Exception) -> str:
-    """A one-line message, also for pydantic's multi-line validation errors."""
-    errors = getattr(exc, "errors", None)
-    if callable(errors):
-        try:
-            first = errors()[0]
-            where = ".".join(str(p) for p in first.get("loc", ()))
-            msg = str(first["msg"]).removeprefix("Value error, ")
-            return f"{where}: {msg}" if where else msg
-        except (KeyError, IndexError, TypeError):  # fall back to the text
-            pass
-    return " ".join(str(exc).split())

@@ -26,6 +26,7 @@ result is reported on.
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
@@ -223,6 +224,18 @@ def calibrate(model: Any, frames: Iterable[Frame], *, past_scans: int = 10, floo
     classes = tuple(ClassCalibration(n, float(total_a[c]), float(total_b[c]), len(last[c][0]),
                                      int(last[c][1].sum()), bool(fitted[c])) for c, n in enumerate(CLASS_NAMES))
     return CalibrationResult(classes, len(frames), floor, before, after)
+
+
+def save_calibrated(model: torch.nn.Module, report: dict[str, Any], out: Path, report_path: Path) -> None:
+    """Write calibrated weights (the report in their metadata, under "calibration") and the report as JSON,
+    each atomically. OSError on a failed write."""
+    import json
+
+    from tp_plugin.atomic import write_text_atomic
+    from tp_plugin.models.weights import save_weights
+
+    save_weights(model, out, metadata={"calibration": json.dumps(report, sort_keys=True)})
+    write_text_atomic(report_path, json.dumps(report, indent=2) + "\n")
 
 
 def _logit(p: np.ndarray) -> np.ndarray:

@@ -5,8 +5,8 @@ training cycle, checkpoints, the trainer loop behind `tp train`, and torchrun DD
     result = train({"model": {...}, "steps": 100}, "runs/my-run")      # or resume=True
 
 Submodules: config (TrainConfig, --set overrides), targets, losses, render_cache, augment, sampling,
-batches (dataset + collate), setup (optimiser, schedule, freezing, DDP), evaluate, checkpoint,
-trainer (the loop), plots.
+batches (dataset + collate), setup (optimiser, schedule, freezing, DDP), evaluate, calibrate (a
+finished run's score calibration), checkpoint, trainer (the loop), plots.
 """
 
 from __future__ import annotations

@@ -56,9 +56,11 @@ lint: setup
 typecheck: setup
 	$(PY) -m mypy
 
-# ruff, then mypy, then the whole suite
+# ruff, then mypy, then the whole suite, one pytest-xdist worker per core (worksteal: a worker that runs out
+# takes tests queued on the other, so the long trainer and export tests do not end the run on one core)
+PYTEST_WORKERS ?= auto
 test: setup lint typecheck
-	$(PY) -m pytest
+	$(PY) -m pytest -n $(PYTEST_WORKERS) --dist worksteal
 
 # The step before refreshing the lock: a fresh $(LATEST) with the newest releases (no lock), what differs
 # from the lock, then ruff, mypy and the suite there. A release that breaks something fails here only;
@@ -73,7 +75,7 @@ test-latest:
 	$(LATEST)/bin/python requirements/lock.py diff $(LOCK)
 	$(LATEST)/bin/ruff check .
 	$(LATEST)/bin/python -m mypy
-	$(LATEST)/bin/python -m pytest
+	$(LATEST)/bin/python -m pytest -n $(PYTEST_WORKERS) --dist worksteal
 	touch $(LATEST)/.passed
 
 # Freeze the environment `make test-latest` passed in as the new lock (commit it with what it needed).

@@ -16,6 +16,12 @@ import pytest
 
 FIXTURES = Path(__file__).parent / "fixtures"
 
+# Under pytest-xdist (`make test` runs `pytest -n auto`) the workers share the cores: torch's thread pool (and
+# OpenMP's, in the subprocesses tests start) gets one worker's share, set before any test imports torch.
+_WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+if _WORKERS > 1:
+    os.environ.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // _WORKERS)))
+
 
 def pip_install_target(project: Path, target: Path) -> None:
     """`pip install` a fixture distribution (wheel build, dist-info and all) into `target`."""

@@ -222,7 +222,7 @@ def _run_variant(v: Variant, seed: int, root: Path, progress: bool) -> dict[str,
         print(f"[study] {v.run_name(seed)}: done ({test_file})", flush=True)
         return json.loads(test_file.read_text())
     cfg = train_config(v, seed, root)
-    if not (run_dir / "last.safetensors").is_file():
+    if not trained(run_dir, v.steps):
         start = cfg.get("transfer", {}).get("init_from")
         if start and not Path(start).is_file():
             raise SystemExit(f"[study] {v.run_name(seed)} needs {start}: run the {lineage(v.name)[-2]} variant of "
@@ -233,8 +233,12 @@ def _run_variant(v: Variant, seed: int, root: Path, progress: bool) -> dict[str,
             print(f"[study] {v.run_name(seed)}: no checkpoint in {run_dir}; starting it over", flush=True)
             shutil.rmtree(run_dir)
         print(f"[study] {v.run_name(seed)}: {'resuming' if resume else 'training'} ({v.steps} steps, "
-              f"at most {v.max_minutes:g} min)", flush=True)
+              f"at most {v.max_minutes:g} min this time)", flush=True)
+        (run_dir / CALIBRATED).unlink(missing_ok=True)  # weights of a run that stopped short are not the run's
         train(None if resume else cfg, run_dir, resume=resume, progress=progress)
+        if not trained(run_dir, v.steps):
+            raise SystemExit(f"[study] {v.run_name(seed)}: stopped at step {training_record(run_dir)['steps']} of "
+                             f"{v.steps} (max_minutes); run it again to continue")
     if not (run_dir / CALIBRATED).is_file():
         calibrate_run(run_dir)
     result = evaluate_test(run_dir)
@@ -311,6 +315,15 @@ def evaluate_test(run_dir: Path) -> dict[str, Any]:
     result = {**splits["test"], "splits": splits, "weights": CALIBRATED}
     result["training"] = training_record(run_dir)
     return result
+
+
+def trained(run_dir: Path, steps: int) -> bool:
+    """Whether the run has trained all its `steps`: its last.safetensors is written at the end of every `tp train`,
+    also one that max_minutes stopped short, so the step count decides (and such a run is resumed, not tested)."""
+    if not (run_dir / "last.safetensors").is_file() or not (run_dir / "metrics.jsonl").is_file():
+        return False
+    done = training_record(run_dir)["steps"]
+    return isinstance(done, int) and done >= steps
 
 
 def training_record(run_dir: Path) -> dict[str, Any]:

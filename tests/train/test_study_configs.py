@@ -145,3 +145,20 @@ def test_out_of_distribution_table(study):
     assert "`vlp32c`" in lines[0]
     assert lines[-1] == "| PointPillars | 0.410 | 0.300 | 0.200 | 0.400 | 0.310 | 0.220 |"
     assert study_report.table_ood({"pointpillars": [_result(0.4, bins)]}, {"pointpillars": "PP"}, "x") == []
+
+
+def test_a_run_that_max_minutes_stopped_short_is_not_trained(study, tmp_path, train_cache):
+    """tp train writes last.safetensors also when max_minutes stops it; the study then resumes the run (the
+    protocol: a slowed run takes longer, not fewer steps) instead of calibrating and testing it."""
+    from tp_plugin.train.trainer import train
+
+    from .conftest import small_config
+
+    short = tmp_path / "short"
+    train(small_config("pointpillars", train_cache, steps=4, max_minutes=1e-6), short, progress=False)
+    assert (short / "last.safetensors").is_file()
+    assert study.training_record(short)["steps"] == 1 and not study.trained(short, 4)
+    whole = tmp_path / "whole"
+    train(small_config("pointpillars", train_cache, steps=2), whole, progress=False)
+    assert study.trained(whole, 2) and not study.trained(whole, 3)
+    assert not study.trained(tmp_path / "missing", 1)

@@ -122,7 +122,6 @@ def _read_files(args: argparse.Namespace) -> tuple[dict, dict]:
 
 
 def _run_model(args: argparse.Namespace) -> tuple[dict, dict]:
-
     from tp_plugin.eval.inference import predict_frames
     from tp_plugin.eval.jsonl import write_boxes_jsonl
     from tp_plugin.postprocess.pipeline import PostprocessConfig

@@ -42,6 +42,7 @@ def load_run(run_dir: Path, frames: int, workers: int = 0) -> LoadedRun:
     from tp_plugin import registries
     from tp_plugin.models.weights import CheckpointError, load_weights
 
+    from .config import validate_train_config
     from .evaluate import val_frames
     from .trainer import TrainError
 
@@ -54,10 +55,9 @@ def load_run(run_dir: Path, frames: int, workers: int = 0) -> LoadedRun:
     if not isinstance(config, dict) or not isinstance(config.get("model"), dict) \
             or not isinstance(config.get("val_data"), dict):
         raise RunFolderError(f"{config_path}: a training config with 'model' and 'val_data' objects is needed")
-    evaluation = config.get("eval")
-    past = evaluation.get("past_scans") if isinstance(evaluation, dict) else None
     registries.load_builtins()
     try:
+        past = validate_train_config(config).eval.past_scans  # what the run's own evaluation streamed
         model = registries.MODELS.build(config["model"])
         load_weights(model, best)
         loaded = val_frames(config, frames, workers=workers)
@@ -65,7 +65,7 @@ def load_run(run_dir: Path, frames: int, workers: int = 0) -> LoadedRun:
         raise RunFolderError(f"{config_path}: {first_error(exc)}") from None
     except CheckpointError as exc:
         raise RunFolderError(first_error(exc)) from None
-    return LoadedRun(model, loaded, past if isinstance(past, int) and past >= 0 else 10)
+    return LoadedRun(model, loaded, past)
 
 
 def calibrate_run(run_dir: Path, *, frames: int = 60, past_scans: int | None = None, floor: float = 0.05,

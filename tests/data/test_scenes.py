@@ -14,7 +14,7 @@ from tp_plugin.data.synthetic import SyntheticDataset
 from tp_plugin.data.synthetic.config import FAST_LIDAR, V1_WORLD
 from tp_plugin.data.synthetic.primitives import BOX, CYLINDER
 
-GENERATED = ("street", "junction", "parking_lot", "open_area", "plaza")
+GENERATED = ("street", "junction", "parking_lot", "open_area", "plaza", "yard")
 PER_KIND = 5
 VEHICLE, VULNERABLE, PEDESTRIAN = (CLASS_NAMES.index(n) for n in ("Vehicle", "VulnerableVehicle", "Pedestrian"))
 
@@ -149,6 +149,33 @@ def test_vehicles_head_every_way_not_along_the_ego(scenes):
     across_v1 = share_across([v1.scene(i) for i in range(8)])
     across = share_across([s for group in scenes.values() for s in group])
     assert across_v1 < 0.15 and across > 0.25, (across_v1, across)
+
+
+def test_yard_vehicles_point_every_way_and_nothing_lines_them_up():
+    """The yard's point (tp_plugin.data.synthetic.scenes.yard): no context gives a vehicle's heading away. Oracle:
+    the vehicles' axes (yaw mod pi). Over all yard scenes they are spread evenly (each 30-degree sector holds
+    8-28% of them); within a scene they do not line up: the largest share of a scene's vehicles within 10 deg
+    of one axis stays low, where a lot's stall rows give most of its cars one axis."""
+    def axes(kind: str, n: int) -> list[np.ndarray]:
+        out = []
+        for scene in (dataset(kind, n).scene(i) for i in range(n)):
+            b = scene.ego_boxes(0.0)
+            out.append(b.yaw[b.label == VEHICLE])
+        return out
+
+    def lined_up(groups: list[np.ndarray]) -> float:
+        """Median over scenes with >= 8 vehicles of the largest share within 10 deg of one vehicle's axis."""
+        share = []
+        for yaw in (g for g in groups if len(g) >= 8):
+            d = np.abs(np.angle(np.exp(2j * (yaw[:, None] - yaw[None, :])))) / 2
+            share.append(float((d < np.deg2rad(10)).mean(axis=1).max()))
+        return float(np.median(share))
+    yard, lot = axes("yard", 16), axes("parking_lot", 16)
+    axis = np.mod(np.concatenate(yard), np.pi)
+    assert len(axis) >= 150, len(axis)
+    shares = np.histogram(axis, bins=6, range=(0.0, np.pi))[0] / len(axis)
+    assert shares.min() > 0.08 and shares.max() < 0.28, shares
+    assert lined_up(yard) < 0.33 and lined_up(lot) > 0.45, (lined_up(yard), lined_up(lot))
 
 
 def test_density_runs_from_empty_to_dense():

@@ -22,7 +22,7 @@ from tp_plugin.registries import DATASETS, SCENES
 from .conftest import fast_config
 
 REFERENCE = json.loads((Path(__file__).parent / "v1_world_reference.json").read_text())
-KINDS = ("corridor", "street", "junction", "parking_lot", "open_area", "plaza")
+KINDS = ("corridor", "street", "junction", "parking_lot", "open_area", "plaza", "yard")
 
 
 def digest(*arrays: np.ndarray) -> str:

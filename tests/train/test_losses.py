@@ -18,6 +18,7 @@ from tp_plugin.train.losses import (
     class_weights,
     detection_loss,
     heading_axis_loss,
+    heading_direction_hinge,
     heading_direction_loss,
     init_class_bias,
     prior_logits,
@@ -169,6 +170,57 @@ def test_wrong_sign_start_recovers_only_with_a_strong_enough_direction_term(dire
             heading_direction_loss(p, t))
         loss.sum().backward()
         opt.step()
+    assert bool(((p * t).sum(dim=1) > 0).all()) is recovers
+
+
+def _descend(p0: torch.Tensor, targets: list[torch.Tensor], shares: list[float], cfg: LossConfig,
+             steps: int = 400) -> torch.Tensor:
+    """p after gradient descent on the expected heading + direction loss over targets drawn with `shares`."""
+    p = p0.clone().requires_grad_(True)
+    direction = heading_direction_hinge if cfg.direction_loss == "hinge" else heading_direction_loss
+    opt = torch.optim.SGD([p], lr=0.05)
+    for _ in range(steps):
+        opt.zero_grad()
+        loss = sum(w * (cfg.heading_weight * heading_axis_loss(p, t, cfg.delta_heading)
+                        + cfg.direction_weight * direction(p, t)) for t, w in zip(targets, shares, strict=True))
+        loss.sum().backward()
+        opt.step()
+    return p.detach()
+
+
+def test_a_cell_whose_sign_the_data_does_not_show_keeps_its_axis_at_full_length_only_with_the_hinge() -> None:
+    # Half the labels say t, half -t (a vehicle whose front and back look alike). The logistic direction
+    # term's pair softplus(-s a) + softplus(s a) is smallest at a = <p, t> = 0, so it shrinks p along the
+    # axis (to ~0.1 against the axis term's pull to 1); the hinge's relu(1 - a) + relu(1 + a) is flat for
+    # |a| <= 1, so p stays on the axis at length ~1. The oracle is plain gradient descent on the loss.
+    rng = torch.Generator().manual_seed(11)
+    yaw = torch.rand(32, generator=rng) * 2 * math.pi
+    t = torch.stack([torch.sin(yaw), torch.cos(yaw)], dim=1)
+    p0 = 0.8 * t + 0.1 * torch.randn(32, 2, generator=rng)
+    logistic = _descend(p0, [t, -t], [0.5, 0.5], LossConfig())
+    hinge = _descend(p0, [t, -t], [0.5, 0.5], LossConfig(direction_loss="hinge", direction_weight=1.5))
+    assert logistic.norm(dim=1).max() < 0.3
+    assert (hinge.norm(dim=1) > 0.95).all()
+    cos = (hinge * t).sum(dim=1).abs() / hinge.norm(dim=1)
+    assert (cos > 0.999).all()  # the hinge pushes along t only: the axis is kept
+    # With a majority sign the hinge settles on it from the wrong side when its net push
+    # (1 - 2 rho) * direction_weight beats the axis term's pull back, heading_weight (1 + a): rho = 0.3 needs
+    # direction_weight > 2.5; at 1.5 the cell stays at a = 0.6 - 1 = -0.4.
+    for weight, settles in ((3.0, True), (1.5, False)):
+        major = _descend(-0.5 * t, [t, -t], [0.7, 0.3], LossConfig(direction_loss="hinge", direction_weight=weight))
+        assert bool(((major * t).sum(dim=1) > 0.9).all()) is settles
+
+
+@pytest.mark.parametrize(("direction_weight", "recovers"), [(1.5, True), (0.5, False)])
+def test_hinge_direction_recovers_a_wrong_sign_only_above_the_heading_weight(direction_weight: float,
+                                                                             recovers: bool) -> None:
+    # The hinge pushes with direction_weight, the axis term pulls back to -t with heading_weight (1 + a):
+    # a cell starting at -0.9 t escapes only when direction_weight > heading_weight.
+    rng = torch.Generator().manual_seed(12)
+    yaw = torch.rand(32, generator=rng) * 2 * math.pi
+    t = torch.stack([torch.sin(yaw), torch.cos(yaw)], dim=1)
+    p = _descend(-0.9 * t + 0.05 * torch.randn(32, 2, generator=rng), [t], [1.0],
+                 LossConfig(direction_loss="hinge", direction_weight=direction_weight))
     assert bool(((p * t).sum(dim=1) > 0).all()) is recovers
 
 

@@ -56,6 +56,8 @@ _SCENE_KINDS = (  # name, module under tp_plugin.data.synthetic.scenes, builder,
      "open land: a country road, fields, trees, hedges and slopes, no buildings; sparse traffic"),
     ("plaza", "plaza", "build_plaza", "PlazaConfig",
      "a pedestrian plaza beside a slow street: many people, cyclists, benches, kiosks, bollards"),
+    ("yard", "yard", "build_yard", "YardConfig",
+     "an unmarked yard: vehicles stand and creep at any heading, things stand about, people walk; ego in the yard"),
 )
 for _name, _module, _builder, _config, _summary in _SCENE_KINDS:
     SCENES.register_lazy(_name, f"tp_plugin.data.synthetic.scenes.{_module}:{_builder}",

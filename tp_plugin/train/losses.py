@@ -30,12 +30,22 @@ cell that starts on the wrong side stays in a wrong-sign minimum even when every
 cells carries the opposite sign, the bound becomes ``direction_weight * s * (1 - 2 rho) / 2 >
 heading_weight``. The default, 1.0 with s = 4, clears the first bound twice over and the second up
 to rho = 0.25.
+
+The logistic term has a cost where the sign is truly ambiguous: its pair softplus(-s a) + softplus(s a),
+a = <p, t>, is smallest at a = 0, so it shrinks such a cell's vector to |p| ~ 0.1-0.3 and the axis is left
+to a short, noisy vector. Measured on the `yard` scene kind (vehicles at any heading, nothing lining them
+up; tiny PointPillars, 1,200 steps from scratch): axis error of the turned vehicles 29.8 deg with it
+(|p| median 0.25), 15.6 deg without any direction term (|p| 0.92). ``direction_loss="hinge"`` uses
+``relu(1 - <p, t>)`` instead: a push of constant size along t only, flat for |a| <= 1 where t and -t
+are equally likely, so an ambiguous cell keeps its axis at full length; where the data shows the sign
+it pushes to a >= 1 and stops. Its bound is ``direction_weight * (1 - 2 rho) > heading_weight``
+(3.0 clears it up to rho = 1/3).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 import numpy as np
 import torch
@@ -65,8 +75,12 @@ class LossConfig(ConfigModel):
     size_weight: float = Field(1.0, ge=0.0, description="weight of the size loss in the total")
     heading_weight: float = Field(1.0, ge=0.0, description="weight of the sign-free heading-axis loss in the total")
     direction_weight: float = Field(
-        1.0, ge=0.0, description="weight of the logistic heading-direction loss; keep it above 2 * heading_weight / "
-        "DIRECTION_SHARPNESS (0.5) or wrong-sign headings get stuck (module docstring)")
+        1.0, ge=0.0, description="weight of the heading-direction loss; keep it above 2 * heading_weight / "
+        "DIRECTION_SHARPNESS (0.5) for the logistic form and above heading_weight for the hinge, or wrong-sign "
+        "headings get stuck (module docstring)")
+    direction_loss: Literal["logistic", "hinge"] = Field(
+        "logistic", description="form of the direction term: logistic softplus(-s <p, t>), or hinge relu(1 - <p, t>), "
+        "which leaves a cell whose sign the data does not show at full length (module docstring)")
     class_weight_power: float = Field(
         0.5, ge=0.0, le=1.0, description="class weights ~ frequency^-power: 0 uniform, 1 inverse frequency")
     aux_weight: float = Field(1.0, ge=0.0, description="weight of the TimePillars auxiliary loss (used by the trainer)")
@@ -99,7 +113,8 @@ def detection_loss(head: HeadOutput, targets: HeadTargets, cfg: LossConfig,
     loc = F.huber_loss(pred[:, 0:3], want[:, 0:3], reduction="sum", delta=cfg.delta_loc) / norm
     size = F.huber_loss(pred[:, 3:6], want[:, 3:6], reduction="sum", delta=cfg.delta_size) / norm
     heading = heading_axis_loss(pred[:, 6:8], want[:, 6:8], cfg.delta_heading).sum() / norm
-    direction = heading_direction_loss(pred[:, 6:8], want[:, 6:8]).sum() / norm
+    direction = (heading_direction_hinge(pred[:, 6:8], want[:, 6:8]) if cfg.direction_loss == "hinge"
+                 else heading_direction_loss(pred[:, 6:8], want[:, 6:8])).sum() / norm
     total = (cfg.cls_weight * cls + cfg.loc_weight * loc + cfg.size_weight * size
              + cfg.heading_weight * heading + cfg.direction_weight * direction)
     return LossTerms(total, cls, loc, size, heading, direction, count)
@@ -144,6 +159,11 @@ def heading_direction_loss(pred: torch.Tensor, target: torch.Tensor,
                            sharpness: float = DIRECTION_SHARPNESS) -> torch.Tensor:
     """Per-cell direction loss (N,): softplus(-s <p, t>), a logistic loss on the sign of p along t."""
     return F.softplus(-sharpness * (pred * target).sum(dim=-1))
+
+
+def heading_direction_hinge(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Per-cell hinge direction loss (N,): relu(1 - <p, t>), a push along t only, none once <p, t> >= 1."""
+    return torch.relu(1.0 - (pred * target).sum(dim=-1))
 
 
 def class_weights(frequencies: Frequencies, power: float) -> torch.Tensor:

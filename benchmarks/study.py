@@ -93,6 +93,9 @@ beam enters: CACHE_FORMAT 4). The first two trained on solid props only (CACHE_F
 (`pointpillars_base`, `pointpillars_c2`) are kept as they were trained, and a study run from scratch trains
 all three on the current world."""
 MAIN_TP_STEPS = 3000
+TP_MAIN_CYCLE = {"k_min": 0, "k_max": 10, "grad_steps": 1}
+"""The main TimePillars' second cosine also starts keyframes on a cold state (k = 0): `tp run` resets the memory
+at every sequence break, and the first scan after one must be sane too."""
 ABLATION_STEPS = 1200  # every ablation row, its own conv reference included
 
 VARIANTS: tuple[Variant, ...] = (
@@ -112,7 +115,13 @@ VARIANTS: tuple[Variant, ...] = (
     # 5 point features, not 4, and starts afresh): a fair third model, not one with a sixth of the others' steps
     Variant("mf_pointpillars", "mf_pointpillars", "MF PointPillars (3 scans)", ("3", "4"), MF_STEPS, 150,
             init="pointpillars", data={"sparse_boxes": "background"}, overrides={"optim": PP_MORE_OPTIM}),
-    Variant("timepillars_conv", "timepillars", "TimePillars, conv motion", ("3", "4"), MAIN_TP_STEPS, 150),
+    # TimePillars' first cosine: the shipped cycle (k in [1, 10] past scans, then the keyframe); the memory never
+    # met a keyframe on a cold state, and on the Ouster drive the first scan after a reset drew 61 boxes (27
+    # unsupported) where the next two drew 13 and 15 (3 each); test mAP 0.273, below PointPillars' 0.324
+    Variant("timepillars_c1", "timepillars", "TimePillars, first cosine (k in [1, 10])", (), MAIN_TP_STEPS, 150),
+    # the second from its best weights, with cold starts in the cycle (k in [0, 10]) and half the peak rate
+    Variant("timepillars_conv", "timepillars", "TimePillars, conv motion", ("3", "4"), MAIN_TP_STEPS, 150,
+            init="timepillars_c1", overrides={"optim": PP_MORE_OPTIM, "cycle": TP_MAIN_CYCLE}),
     # ablations at one shorter budget, in the order they run: Table 2 (aux task), Table 1 (GRU placement),
     # the motion rows of Table 3b, then Table 2's no-warp starts (their time cap is 40 minutes: other work shared
     # the 2 cores while they trained; the step budget is the same 1,200 as every ablation's)

@@ -36,7 +36,7 @@ def resolved(study, name: str, root: Path, seed: int = 0) -> dict:
 def test_every_variant_is_a_valid_train_config(study, tmp_path):
     load_builtins()
     names = [v.name for v in study.VARIANTS]
-    assert len(set(names)) == len(names) == 12
+    assert len(set(names)) == len(names) == 13
     for name in names:
         cfg = resolved(study, name, tmp_path)
         assert cfg["steps"] == study.BY_NAME[name].steps and cfg["train_data"]["split"] == "train"
@@ -59,7 +59,7 @@ def test_pointpillars_is_the_shipped_config(study, tmp_path):
         assert resolved(study, name, tmp_path, seed=1) == train_config_dict(validate_train_config(more))
     assert study.lineage("pointpillars") == ["pointpillars_base", "pointpillars_c2", "pointpillars"]
     assert study.lineage("timepillars_conv") == ["pointpillars_base", "pointpillars_c2", "pointpillars",
-                                                 "timepillars_conv"]
+                                                 "timepillars_c1", "timepillars_conv"]
     # MF PointPillars starts from the main PointPillars too (the first layer of its encoder does not fit)
     assert study.lineage("mf_pointpillars") == ["pointpillars_base", "pointpillars_c2", "pointpillars",
                                                 "mf_pointpillars"]
@@ -75,10 +75,15 @@ def test_timepillars_variants_follow_the_protocol(study, tmp_path):
     assert MODELS.validate(main["model"]) == preset  # the shipped weights fit `--preset lite-120m`
     for name in [v.name for v in study.VARIANTS if v.model == "timepillars"]:
         cfg = resolved(study, name, tmp_path, seed=1)
-        assert cfg["transfer"]["init_from"] == str(tmp_path / "pointpillars-s1" / "best.safetensors")
+        # every TimePillars starts from the main PointPillars, the main one's second cosine from its first
+        start = "timepillars_c1" if name == "timepillars_conv" else "pointpillars"
+        assert cfg["transfer"]["init_from"] == str(tmp_path / f"{start}-s1" / "best.safetensors")
         assert cfg["transfer"]["freeze"] == ["encoder", "dense.backbone.blocks"]
-        # trained for streams that do not end (the shipped cycle), tested over the paper's 3 scans
-        assert (cfg["cycle"]["k_min"], cfg["cycle"]["k_max"], cfg["eval"]["past_scans"]) == (1, 10, 2)
+        # trained for streams that do not end (the shipped cycle; the main second cosine from a cold state
+        # too), tested over the paper's 3 scans
+        k_min = 0 if name == "timepillars_conv" else 1
+        assert (cfg["cycle"]["k_min"], cfg["cycle"]["k_max"], cfg["eval"]["past_scans"]) == (k_min, 10, 2)
+    assert resolved(study, "timepillars_conv", tmp_path)["optim"]["lr"] == 0.001
     motion = {n: resolved(study, n, tmp_path)["model"]["motion"] for n in
               ("abl_conv", "abl_conv_noaux", "abl_conv_nowarp", "abl_conv_nowarp_noaux")}
     assert [(m["aux_head"], m["init_cell_size"]) for m in motion.values()] == [

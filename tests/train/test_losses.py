@@ -14,11 +14,11 @@ from tp_plugin.data.types import CLASS_NAMES, BevGrid, Boxes
 from tp_plugin.models.head import AnchorFreeHead, HeadOutput
 from tp_plugin.postprocess.decode import decode_head_maps
 from tp_plugin.train.losses import (
+    DIRECTION_TERMS,
     LossConfig,
     class_weights,
     detection_loss,
     heading_axis_loss,
-    heading_direction_hinge,
     heading_direction_loss,
     init_class_bias,
     prior_logits,
@@ -177,7 +177,7 @@ def _descend(p0: torch.Tensor, targets: list[torch.Tensor], shares: list[float],
              steps: int = 400) -> torch.Tensor:
     """p after gradient descent on the expected heading + direction loss over targets drawn with `shares`."""
     p = p0.clone().requires_grad_(True)
-    direction = heading_direction_hinge if cfg.direction_loss == "hinge" else heading_direction_loss
+    direction = DIRECTION_TERMS[cfg.direction_loss]
     opt = torch.optim.SGD([p], lr=0.05)
     for _ in range(steps):
         opt.zero_grad()

@@ -39,12 +39,14 @@ up; tiny PointPillars, 1,200 steps from scratch): axis error of the turned vehic
 ``relu(1 - <p, t>)`` instead: a push of constant size along t only, flat for |a| <= 1 where t and -t
 are equally likely, so an ambiguous cell keeps its axis at full length; where the data shows the sign
 it pushes to a >= 1 and stops. Its bound is ``direction_weight * (1 - 2 rho) > heading_weight``
-(3.0 clears it up to rho = 1/3).
+(3.0 clears it up to rho = 1/3). It is not the default: on the same yard runs it kept |p| at 0.84 but the
+axis error stayed at 29.7 deg, so what costs the axis there is the per-sample push of a sign the model
+cannot see, not the shrinking.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Literal, NamedTuple
 
 import numpy as np
@@ -113,8 +115,7 @@ def detection_loss(head: HeadOutput, targets: HeadTargets, cfg: LossConfig,
     loc = F.huber_loss(pred[:, 0:3], want[:, 0:3], reduction="sum", delta=cfg.delta_loc) / norm
     size = F.huber_loss(pred[:, 3:6], want[:, 3:6], reduction="sum", delta=cfg.delta_size) / norm
     heading = heading_axis_loss(pred[:, 6:8], want[:, 6:8], cfg.delta_heading).sum() / norm
-    direction = (heading_direction_hinge(pred[:, 6:8], want[:, 6:8]) if cfg.direction_loss == "hinge"
-                 else heading_direction_loss(pred[:, 6:8], want[:, 6:8])).sum() / norm
+    direction = DIRECTION_TERMS[cfg.direction_loss](pred[:, 6:8], want[:, 6:8]).sum() / norm
     total = (cfg.cls_weight * cls + cfg.loc_weight * loc + cfg.size_weight * size
              + cfg.heading_weight * heading + cfg.direction_weight * direction)
     return LossTerms(total, cls, loc, size, heading, direction, count)
@@ -164,6 +165,11 @@ def heading_direction_loss(pred: torch.Tensor, target: torch.Tensor,
 def heading_direction_hinge(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Per-cell hinge direction loss (N,): relu(1 - <p, t>), a push along t only, none once <p, t> >= 1."""
     return torch.relu(1.0 - (pred * target).sum(dim=-1))
+
+
+DIRECTION_TERMS: dict[str, Callable[[torch.Tensor, torch.Tensor], torch.Tensor]] = {
+    "logistic": heading_direction_loss, "hinge": heading_direction_hinge}
+"""The per-cell direction term of each `LossConfig.direction_loss`."""
 
 
 def class_weights(frequencies: Frequencies, power: float) -> torch.Tensor:

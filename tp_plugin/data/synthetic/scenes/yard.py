@@ -13,6 +13,8 @@ The ego stands in the yard or creeps across it. A yard is no road: the scene rec
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from pydantic import Field
 
@@ -43,6 +45,28 @@ class YardConfig(PopulatedConfig):
     ego_stopped: float = Field(0.5, ge=0.0, le=1.0, description="share of scenes where the ego stands")
 
 
+class _Yard(NamedTuple):
+    """The yard's rectangle in map coordinates: centred on the origin, half sides hx, hy, turned by yaw."""
+
+    yaw: float
+    hx: float
+    hy: float
+
+    @property
+    def area_ha(self) -> float:
+        return 4 * self.hx * self.hy / 1e4
+
+    def to_map(self, u: float, v: float) -> tuple[float, float]:
+        """A point given in the yard's own axes, in map coordinates."""
+        c, s = np.cos(self.yaw), np.sin(self.yaw)
+        return float(c * u - s * v), float(s * u + c * v)
+
+    def spot(self, rng: np.random.Generator, inset: float) -> tuple[float, float]:
+        """A uniform point of the yard, `inset` metres inside its edges, in map coordinates."""
+        u, v = rng.uniform(-1.0, 1.0, 2) * (max(self.hx - inset, 0.0), max(self.hy - inset, 0.0))
+        return self.to_map(u, v)
+
+
 class YardScenes:
     def __init__(self, cfg: YardConfig) -> None:
         self.cfg = cfg
@@ -54,10 +78,10 @@ class YardScenes:
         dens = draw_density(rng, cfg.density, cfg.empty, density)
         lo, hi = sorted(cfg.size)
         hx, hy = (float(rng.uniform(lo, hi)) / 2 for _ in range(2))
-        yard_yaw = float(rng.uniform(-np.pi, np.pi))  # the yard's edges at any angle to the ego
+        yard = _Yard(float(rng.uniform(-np.pi, np.pi)), hx, hy)  # the yard's edges at any angle to the ego
         world = World()
-        world.walkable(rect_quad(0.0, 0.0, yard_yaw, hx, hy))
-        world.patch(0.0, 0.0, yard_yaw, hx, hy, float(rng.uniform(0.08, 0.3)))
+        world.walkable(rect_quad(0.0, 0.0, yard.yaw, hx, hy))
+        world.patch(0.0, 0.0, yard.yaw, hx, hy, float(rng.uniform(0.08, 0.3)))
         # The ego near the yard's middle, heading anywhere; it stands or creeps.
         stopped = rng.random() < cfg.ego_stopped
         speed = SpeedProfile(0.0, 0.0) if stopped else SpeedProfile(float(rng.uniform(1.0, 4.0)), 0.0, 5.0)
@@ -65,24 +89,17 @@ class YardScenes:
         ego_heading = float(rng.uniform(-np.pi, np.pi))
         before = speed.v0 * history + HISTORY_MARGIN
         ego = world.add_path(Path.straight((ex, ey), ego_heading, 150.0, before=before))
-        self._edges(world, rngs(2), yard_yaw, hx, hy, clutter)
-        self._stuff(world, rngs(3), yard_yaw, hx, hy, clutter)
-        self._vehicles(world, rngs(4), yard_yaw, hx, hy, dens, history)
-        self._people(world, rngs(5), yard_yaw, hx, hy, dens, history)
+        self._edges(world, rngs(2), yard, clutter)
+        self._stuff(world, rngs(3), yard, clutter)
+        self._vehicles(world, rngs(4), yard, dens, history)
+        self._people(world, rngs(5), yard, dens, history)
         env = f"{2 * hx:.0f} x {2 * hy:.0f} m yard, ego {'waiting' if stopped else 'creeping'}"
         return world.finish(scene_id, "yard", env, ego, speed)
 
     @staticmethod
-    def _spot(rng: np.random.Generator, yaw: float, hx: float, hy: float, inset: float) -> tuple[float, float]:
-        """A uniform point of the yard, `inset` metres inside its edges, in map coordinates."""
-        u, v = rng.uniform(-1.0, 1.0, 2) * (max(hx - inset, 0.0), max(hy - inset, 0.0))
-        c, s = np.cos(yaw), np.sin(yaw)
-        return float(c * u - s * v), float(s * u + c * v)
-
-    @staticmethod
-    def _edges(world: World, rng: np.random.Generator, yaw: float, hx: float, hy: float, clutter: float) -> None:
+    def _edges(world: World, rng: np.random.Generator, yard: _Yard, clutter: float) -> None:
         """A fence or a hedge along some of the yard's four sides."""
-        c, s = np.cos(yaw), np.sin(yaw)
+        hx, hy = yard.hx, yard.hy
         for ox, oy, side_yaw, length in ((0.0, -hy, 0.0, 2 * hx), (0.0, hy, 0.0, 2 * hx),
                                          (-hx, 0.0, np.pi / 2, 2 * hy), (hx, 0.0, np.pi / 2, 2 * hy)):
             if rng.random() > min(1.0, 0.5 * clutter):
@@ -90,33 +107,28 @@ class YardScenes:
             fence = rng.random() < 0.5
             rows = props.wall(length, float(rng.uniform(1.0, 2.0)), 0.05, float(rng.uniform(0.2, 0.4))) if fence \
                 else props.hedge(rng, length)
-            world.prop(float(c * ox - s * oy), float(s * ox + c * oy), yaw + side_yaw, rows,
-                       name="fence" if fence else "hedge")
+            world.prop(*yard.to_map(ox, oy), yard.yaw + side_yaw, rows, name="fence" if fence else "hedge")
 
-    def _stuff(self, world: World, rng: np.random.Generator, yaw: float, hx: float, hy: float,
-               clutter: float) -> None:
-        area_ha = 4 * hx * hy / 1e4
-        for _ in range(rng.poisson(40.0 * area_ha * clutter)):
+    @staticmethod
+    def _stuff(world: World, rng: np.random.Generator, yard: _Yard, clutter: float) -> None:
+        for _ in range(rng.poisson(40.0 * yard.area_ha * clutter)):
             name = shapes.draw(rng, STUFF)
-            x, y = self._spot(rng, yaw, hx, hy, 2.0)
+            x, y = yard.spot(rng, 2.0)
             world.prop(x, y, float(rng.uniform(-np.pi, np.pi)), props.PROPS[name](rng), name=name)
 
-    def _vehicles(self, world: World, rng: np.random.Generator, yaw: float, hx: float, hy: float, dens: float,
-                  history: float) -> None:
-        area_ha = 4 * hx * hy / 1e4
-        for _ in range(rng.poisson(VEHICLES_PER_HA * area_ha * dens)):
+    def _vehicles(self, world: World, rng: np.random.Generator, yard: _Yard, dens: float, history: float) -> None:
+        for _ in range(rng.poisson(VEHICLES_PER_HA * yard.area_ha * dens)):
             body = shapes.draw_body(rng, shapes.PARKED if rng.random() < 0.85 else shapes.TRAFFIC)
-            x, y = self._spot(rng, yaw, hx, hy, 3.0)
+            x, y = yard.spot(rng, 3.0)
             heading = float(rng.uniform(-np.pi, np.pi))
             v = float(rng.uniform(1.0, 3.5)) if rng.random() < self.cfg.moving else 0.0
             path = world.add_path(Path.straight((x, y), heading, 40.0, before=v * history + HISTORY_MARGIN))
             world.road_user(body, path, 0.0, v, rng, v_max=4.0)
 
-    def _people(self, world: World, rng: np.random.Generator, yaw: float, hx: float, hy: float, dens: float,
-                history: float) -> None:
-        area_ha = 4 * hx * hy / 1e4
-        for _ in range(rng.poisson(PEOPLE_PER_HA * area_ha * dens)):
-            x, y = self._spot(rng, yaw, hx, hy, 1.0)
+    @staticmethod
+    def _people(world: World, rng: np.random.Generator, yard: _Yard, dens: float, history: float) -> None:
+        for _ in range(rng.poisson(PEOPLE_PER_HA * yard.area_ha * dens)):
+            x, y = yard.spot(rng, 1.0)
             heading = float(rng.uniform(-np.pi, np.pi))
             v = float(rng.uniform(0.8, 1.5)) if rng.random() < 0.7 else 0.0
             # a walker stays in the yard over the scene's horizon or is dropped (World keeps people on walkable ground)

@@ -218,6 +218,12 @@ def run_lock(root: Path, name: str) -> Iterator[None]:
 
 
 def run_variant(v: Variant, seed: int, root: Path, progress: bool) -> dict[str, Any]:
+    test_file = root / v.run_name(seed) / "test.json"
+    if test_file.is_file():
+        # a finished run needs no lock: test.json is its last file, written atomically. Reading it under the
+        # lock made a second process stop on a finished parent the first one was only checking.
+        print(f"[study] {v.run_name(seed)}: done ({test_file})", flush=True)
+        return json.loads(test_file.read_text())
     with run_lock(root, v.run_name(seed)):
         return _run_variant(v, seed, root, progress)
 
@@ -227,7 +233,7 @@ def _run_variant(v: Variant, seed: int, root: Path, progress: bool) -> dict[str,
 
     run_dir = root / v.run_name(seed)
     test_file = run_dir / "test.json"
-    if test_file.is_file():
+    if test_file.is_file():  # finished by another process while this one waited to start
         print(f"[study] {v.run_name(seed)}: done ({test_file})", flush=True)
         return json.loads(test_file.read_text())
     cfg = train_config(v, seed, root)

@@ -167,3 +167,20 @@ def test_a_run_that_max_minutes_stopped_short_is_not_trained(study, tmp_path, tr
     train(small_config("pointpillars", train_cache, steps=2), whole, progress=False)
     assert study.trained(whole, 2) and not study.trained(whole, 3)
     assert not study.trained(tmp_path / "missing", 1)
+
+
+def test_a_finished_run_is_read_while_another_process_holds_its_lock(study, tmp_path):
+    """Two study processes share a lineage's finished parents: the second one reads a parent's test.json while
+    the first holds that run's lock (checking it), instead of stopping; an unfinished run stays exclusive."""
+    import fcntl
+
+    variant = study.BY_NAME["pointpillars_base"]
+    name = variant.run_name(0)
+    (tmp_path / name).mkdir()
+    (tmp_path / name / "test.json").write_text(json.dumps({"NDS": 0.5, "mAP": 0.4}))
+    with open(tmp_path / f".{name}.lock", "w") as other:  # another open file: flock conflicts as between processes
+        fcntl.flock(other, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        assert study.run_variant(variant, 0, tmp_path, progress=False) == {"NDS": 0.5, "mAP": 0.4}
+        (tmp_path / name / "test.json").unlink()
+        with pytest.raises(SystemExit, match="another study process holds"):
+            study.run_variant(variant, 0, tmp_path, progress=False)

@@ -314,6 +314,8 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--docs", type=Path, default=ROOT / "docs" / "benchmarks.md", help="the section goes here")
     parser.add_argument("--no-docs", dest="docs", action="store_const", const=None, help="print only")
     parser.add_argument("--note", default="", help="a sentence added to the docs section (e.g. which weights)")
+    parser.add_argument("--section", default=SECTION,
+                        help=f"the docs section's title (default {SECTION!r}; another keeps that one as it is)")
     args = parser.parse_args(argv)
     if args.scenes < 1 or args.depth_scenes < 1 or args.scans_per_frame < 1 or min(args.depths) < 0:
         parser.error("--scenes, --depth-scenes and --scans-per-frame must be >= 1, --depths >= 0")
@@ -373,7 +375,7 @@ def write_docs(args: argparse.Namespace, argv: list[str] | None, text: str, dept
         f"PointPillars its 3 scans) ({t_depth:.0f} s):\n\n{depth_text}\n\nTarget (issue 22, TimePillars "
         f"v2): mAP after 59 within 0.01 of (or above) mAP after 2, and at least PointPillars + 0.05 at every depth.")
     section = (
-        f"{SECTION}\n\nCommand: `{cmd.strip()}` ({total:.0f} s on this 2-core machine, shared; {world}, "
+        f"{args.section}\n\nCommand: `{cmd.strip()}` ({total:.0f} s on this 2-core machine, shared; {world}, "
         f"test split, seed {args.seed}). {args.scenes} test keyframes, each after "
         f"{args.scans_per_frame - 1} past scans; every model exported through the ship gate and run by "
         f"StreamingDetector; boxes counted at score >= {args.score_threshold:g}, metrics at the floor "
@@ -388,8 +390,8 @@ def write_docs(args: argparse.Namespace, argv: list[str] | None, text: str, dept
         f"weights): at most 1 box a frame with the objects "
         f"removed or without road users; turned mAP within 0.05 of the unturned; at most 2 boxes per object."
         f"{depth}\n")
-    replace_section(args.docs, SECTION, section)
-    print(f"wrote section {SECTION!r} to {args.docs}")
+    replace_section(args.docs, args.section, section)
+    print(f"wrote section {args.section!r} to {args.docs}")
 
 
 if __name__ == "__main__":

@@ -52,7 +52,8 @@ HELDOUT_SENSOR = "vlp32c"
 STUDY_THREADS = 1  # torch threads per training process (see train_config)
 
 FREEZE = ("encoder", "dense.backbone.blocks")
-"""Frozen in every TimePillars variant (from the PointPillars weights), as the paper does."""
+"""Frozen in TimePillars variants (from the PointPillars weights), as the paper does; timepillars_c3 trains the
+backbone blocks too (Variant.freeze)."""
 
 
 @dataclass(frozen=True)
@@ -72,6 +73,7 @@ class Variant:
     seeds: tuple[int, ...] = (0,)
     overrides: dict[str, Any] = field(default_factory=dict)
     init: str | None = None  # a variant whose best weights (same seed) this one starts from, nothing frozen
+    freeze: tuple[str, ...] = FREEZE  # TimePillars: the modules kept as its start left them
     data: dict[str, Any] = field(default_factory=dict)  # merged into the config's "data" section
 
     def run_name(self, seed: int) -> str:
@@ -96,6 +98,9 @@ MAIN_TP_STEPS = 3000
 TP_MAIN_CYCLE = {"k_min": 0, "k_max": 10, "grad_steps": 1}
 """The main TimePillars' second cosine also starts keyframes on a cold state (k = 0): `tp run` resets the memory
 at every sequence break, and the first scan after one must be sane too."""
+TP_C3_OPTIM = {**PP_MORE_OPTIM, "lr": 0.0005}
+"""The third cosine trains the backbone's blocks too: half the second's peak rate, so that the PointPillars
+features the head was fitted to move slowly."""
 ABLATION_STEPS = 1200  # every ablation row, its own conv reference included
 
 VARIANTS: tuple[Variant, ...] = (
@@ -122,6 +127,11 @@ VARIANTS: tuple[Variant, ...] = (
     # the second from its best weights, with cold starts in the cycle (k in [0, 10]) and half the peak rate
     Variant("timepillars_conv", "timepillars", "TimePillars, conv motion", ("3", "4"), MAIN_TP_STEPS, 150,
             init="timepillars_c1", overrides={"optim": PP_MORE_OPTIM, "cycle": TP_MAIN_CYCLE}),
+    # a third cosine that also trains the backbone's blocks (the encoder stays frozen): the second one ended at
+    # test mAP 0.316 against PointPillars' 0.324, its val mAP flat over its second half (0.342 at 1,500 and
+    # 3,000), with only the projection, memory, upsampling and head to adapt to the 16-channel state
+    Variant("timepillars_c3", "timepillars", "TimePillars, third cosine, backbone trained", (), MAIN_TP_STEPS, 300,
+            init="timepillars_conv", freeze=("encoder",), overrides={"optim": TP_C3_OPTIM, "cycle": TP_MAIN_CYCLE}),
     # ablations at one shorter budget, in the order they run: Table 2 (aux task), Table 1 (GRU placement),
     # the motion rows of Table 3b, then Table 2's no-warp starts (their time cap is 40 minutes: other work shared
     # the 2 cores while they trained; the step budget is the same 1,200 as every ablation's)
@@ -190,7 +200,7 @@ def train_config(v: Variant, seed: int, root: Path) -> dict[str, Any]:
     if v.model == "timepillars":
         cfg["model"] = timepillars_model(v)
         pp = root / BY_NAME[lineage(v.name)[-2]].run_name(seed) / "best.safetensors"
-        cfg["transfer"] = {"init_from": str(pp), "freeze": list(FREEZE)}
+        cfg["transfer"] = {"init_from": str(pp), "freeze": list(v.freeze)}
         # the shipped cycle (k in [1, 10] past scans warm the memory, then the annotated keyframe); the val
         # and test keyframes are streamed over SCANS - 1 past scans, as the paper's Table 3 compares
         cfg["eval"] = {**cfg.get("eval", {}), "past_scans": SCANS - 1}

@@ -33,7 +33,9 @@ ENTRIES = (("pp-tiny-test-v1", "pointpillars", 0), ("pp-tiny-test-v2", "pointpil
            ("tp-tiny-test-v1", "timepillars", 2))
 SHIPPED = {"pointpillars-lite-120m-synth-v2": ("pointpillars", "lite-120m"),
            "pointpillars-lite-120m-synth-v1": ("pointpillars", "lite-120m"),
+           "mf_pointpillars-lite-120m-synth-v2": ("mf_pointpillars", "lite-120m"),
            "mf_pointpillars-lite-120m-synth-v1": ("mf_pointpillars", "lite-120m"),
+           "timepillars-lite-120m-synth-v2": ("timepillars", "lite-120m"),
            "timepillars-lite-120m-synth-v1": ("timepillars", "lite-120m")}
 
 

@@ -36,7 +36,7 @@ def resolved(study, name: str, root: Path, seed: int = 0) -> dict:
 def test_every_variant_is_a_valid_train_config(study, tmp_path):
     load_builtins()
     names = [v.name for v in study.VARIANTS]
-    assert len(set(names)) == len(names) == 13
+    assert len(set(names)) == len(names) == 14
     for name in names:
         cfg = resolved(study, name, tmp_path)
         assert cfg["steps"] == study.BY_NAME[name].steps and cfg["train_data"]["split"] == "train"
@@ -76,14 +76,18 @@ def test_timepillars_variants_follow_the_protocol(study, tmp_path):
     for name in [v.name for v in study.VARIANTS if v.model == "timepillars"]:
         cfg = resolved(study, name, tmp_path, seed=1)
         # every TimePillars starts from the main PointPillars, the main one's second cosine from its first
-        start = "timepillars_c1" if name == "timepillars_conv" else "pointpillars"
+        # and the third cosine from the second (the one that also trains the backbone's blocks)
+        start = {"timepillars_conv": "timepillars_c1", "timepillars_c3": "timepillars_conv"}.get(name, "pointpillars")
         assert cfg["transfer"]["init_from"] == str(tmp_path / f"{start}-s1" / "best.safetensors")
-        assert cfg["transfer"]["freeze"] == ["encoder", "dense.backbone.blocks"]
-        # trained for streams that do not end (the shipped cycle; the main second cosine from a cold state
-        # too), tested over the paper's 3 scans
-        k_min = 0 if name == "timepillars_conv" else 1
+        frozen = ["encoder"] if name == "timepillars_c3" else ["encoder", "dense.backbone.blocks"]
+        assert cfg["transfer"]["freeze"] == frozen, name
+        # trained for streams that do not end (the shipped cycle; the main second and third cosines from a cold
+        # state too), tested over the paper's 3 scans
+        k_min = 0 if name in ("timepillars_conv", "timepillars_c3") else 1
         assert (cfg["cycle"]["k_min"], cfg["cycle"]["k_max"], cfg["eval"]["past_scans"]) == (k_min, 10, 2)
     assert resolved(study, "timepillars_conv", tmp_path)["optim"]["lr"] == 0.001
+    assert resolved(study, "timepillars_c3", tmp_path)["optim"]["lr"] == 0.0005
+    assert study.lineage("timepillars_c3")[-3:] == ["timepillars_c1", "timepillars_conv", "timepillars_c3"]
     motion = {n: resolved(study, n, tmp_path)["model"]["motion"] for n in
               ("abl_conv", "abl_conv_noaux", "abl_conv_nowarp", "abl_conv_nowarp_noaux")}
     assert [(m["aux_head"], m["init_cell_size"]) for m in motion.values()] == [

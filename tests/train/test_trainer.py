@@ -58,6 +58,9 @@ def test_a_resume_keeps_one_record_per_step(tmp_path, train_cache) -> None:
     records = read_jsonl(run / "metrics.jsonl")
     assert [r["step"] for r in records if r["kind"] == "train"] == list(range(1, 9))
     assert {r["step"]: r["loss"] for r in records if r["kind"] == "train" and r["step"] > 4} == rest
+    # elapsed_s counts the run's training time over the resume (max_minutes still bounds each process)
+    elapsed = [r["elapsed_s"] for r in records if r["kind"] == "train"]
+    assert elapsed == sorted(elapsed) and elapsed[4] > elapsed[3] > 0, elapsed
 
 
 def test_a_run_writes_its_folder_and_learns(tmp_path, train_cache) -> None:

@@ -170,6 +170,8 @@ class _Run:
         except TypeError as exc:
             raise TrainError(f"train_data / val_data: {exc}") from None
         self.skipped_frames = 0  # unreadable frames replaced so far (datasets read from disk)
+        self.elapsed_before = 0.0  # seconds the processes before a resume trained (to its checkpoint)
+        self._start = time.perf_counter()
         self.k_range = (cfg.cycle.k_min, cfg.cycle.k_max) if self.model.state_kind == "hidden" else (0, 0)
         self.transfer_report: dict[str, Any] | None = None
         if cfg.transfer.init_from and not resume:
@@ -251,6 +253,7 @@ class _Run:
         self.step = int(state["step"])
         self.best = dict(state.get("best", self.best))
         self.skipped_frames = int(state.get("skipped_frames", 0))
+        self.elapsed_before = float(state.get("elapsed_s", 0.0))
         if state.get("scaler"):
             self.scaler.load_state_dict(state["scaler"])
         self.sampler.load_state_dict(state["sampler"])
@@ -303,6 +306,7 @@ class _Run:
             tdist.barrier()
         bar = _bar(cfg.steps, "train", self.progress, initial=self.step)
         start, last_eval, out_of_time = time.perf_counter(), None, False
+        self._start = start  # max_minutes bounds this process; elapsed_s counts the run's time over resumes
         window = {"loss": 0.0, "n": 0, "data": 0.0, "compute": 0.0, "samples": 0}
         while self.step < cfg.steps:
             epoch, position = self._epoch_position()
@@ -330,7 +334,7 @@ class _Run:
                                   loss_mean=window["loss"] / window["n"],
                                   data_wait=window["data"] / busy if busy else 0.0,
                                   samples_per_s=window["samples"] / busy if busy else 0.0,
-                                  step_s=busy / window["n"], elapsed_s=time.perf_counter() - start,
+                                  step_s=busy / window["n"], elapsed_s=self._elapsed(),
                                   skipped_frames=self.skipped_frames)
                     bar.set_postfix(loss=f"{record['loss_mean']:.3f}", lr=f"{record['lr']:.2e}",
                                     sps=f"{record['samples_per_s']:.1f}")
@@ -353,6 +357,10 @@ class _Run:
             save_weights(self.model, self.run_dir / "last.safetensors")
             self._plot()
         return {"step": self.step, "best": self.best, "eval": last_eval, "skipped_frames": self.skipped_frames}
+
+    def _elapsed(self) -> float:
+        """Seconds of training in the run so far: this process's and those before its resume."""
+        return self.elapsed_before + time.perf_counter() - self._start
 
     def _out_of_time(self, start: float) -> bool:
         """Whether max_minutes has passed; under DDP rank 0's clock decides for every rank."""
@@ -429,6 +437,7 @@ class _Run:
         epoch, position = self._epoch_position()
         sampler = {**self.sampler.state_dict(consumed=0), "epoch": epoch, "position": position}
         state = {"step": self.step, "best": self.best, "sampler": sampler, "skipped_frames": self.skipped_frames,
+                 "elapsed_s": self._elapsed(),
                  "scaler": self.scaler.state_dict() if self.scaler.is_enabled() else {}}
         save_checkpoint(self.run_dir, self.step, self.model, self.optimizer, self.scheduler, state,
                         keep_last=self.cfg.checkpoint.keep_last)

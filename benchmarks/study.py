@@ -351,13 +351,26 @@ def trained(run_dir: Path, steps: int) -> bool:
     return isinstance(done, int) and done >= steps
 
 
+def run_seconds(train_rows: list[dict[str, Any]]) -> float:
+    """The run's training time from its train records' elapsed_s. Runs trained before tp train carried elapsed_s
+    over a resume restart it at 0 in the resumed process: each such segment adds its last value."""
+    total = previous = 0.0
+    for row in train_rows:
+        if "elapsed_s" not in row:
+            continue
+        if row["elapsed_s"] < previous:  # a resume of the old kind: a new process's clock
+            total += previous
+        previous = row["elapsed_s"]
+    return total + previous
+
+
 def training_record(run_dir: Path) -> dict[str, Any]:
     """Steps, wall time and the best val step, from the run's metrics.jsonl and best.json."""
     rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
     train_rows = [r for r in rows if r.get("kind") == "train"]
     best = json.loads((run_dir / "best.json").read_text()) if (run_dir / "best.json").is_file() else {}
     last = train_rows[-1] if train_rows else {}
-    return {"steps": last.get("step"), "elapsed_min": round(last.get("elapsed_s", 0.0) / 60, 1),
+    return {"steps": last.get("step"), "elapsed_min": round(run_seconds(train_rows) / 60, 1),
             "step_s_median": statistics.median(steps) if (steps := [r["step_s"] for r in train_rows if "step_s" in r])
             else None, "best": best}
 

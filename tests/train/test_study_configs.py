@@ -188,3 +188,12 @@ def test_a_finished_run_is_read_while_another_process_holds_its_lock(study, tmp_
         (tmp_path / name / "test.json").unlink()
         with pytest.raises(SystemExit, match="another study process holds"):
             study.run_variant(variant, 0, tmp_path, progress=False)
+
+
+def test_run_seconds_adds_the_segments_of_old_resumes(study):
+    """Runs resumed before tp train carried elapsed_s over restart it at 0; the study sums the segments."""
+    rows = [{"step": 1, "elapsed_s": 10.0}, {"step": 2, "elapsed_s": 20.0}, {"step": 3, "elapsed_s": 4.0},
+            {"step": 4, "elapsed_s": 9.0}, {"step": 5}]
+    assert study.run_seconds(rows) == 29.0
+    assert study.run_seconds([{"step": 1, "elapsed_s": 5.0}, {"step": 2, "elapsed_s": 7.5}]) == 7.5  # carried over
+    assert study.run_seconds([]) == 0.0

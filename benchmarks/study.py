@@ -97,7 +97,9 @@ all three on the current world."""
 MAIN_TP_STEPS = 3000
 TP_MAIN_CYCLE = {"k_min": 0, "k_max": 10, "grad_steps": 1}
 """The main TimePillars' second cosine also starts keyframes on a cold state (k = 0): `tp run` resets the memory
-at every sequence break, and the first scan after one must be sane too."""
+at every sequence break, and the first scan after one must be sane too (the shipped configs' cycle since)."""
+TP_FIRST_CYCLE = {"k_min": 1, "k_max": 10, "grad_steps": 1}
+"""The cycle TimePillars' first cosine trained with: the paper's k in [1, 10], the shipped configs' before k_min 0."""
 TP_C3_OPTIM = {**PP_MORE_OPTIM, "lr": 0.0005}
 """The third cosine trains the backbone's blocks too: half the second's peak rate, so that the PointPillars
 features the head was fitted to move slowly."""
@@ -123,7 +125,8 @@ VARIANTS: tuple[Variant, ...] = (
     # TimePillars' first cosine: the shipped cycle (k in [1, 10] past scans, then the keyframe); the memory never
     # met a keyframe on a cold state, and on the Ouster drive the first scan after a reset drew 61 boxes (27
     # unsupported) where the next two drew 13 and 15 (3 each); test mAP 0.273, below PointPillars' 0.324
-    Variant("timepillars_c1", "timepillars", "TimePillars, first cosine (k in [1, 10])", (), MAIN_TP_STEPS, 150),
+    Variant("timepillars_c1", "timepillars", "TimePillars, first cosine (k in [1, 10])", (), MAIN_TP_STEPS, 150,
+            overrides={"cycle": TP_FIRST_CYCLE}),
     # the second from its best weights, with cold starts in the cycle (k in [0, 10]) and half the peak rate
     Variant("timepillars_conv", "timepillars", "TimePillars, conv motion", ("3", "4"), MAIN_TP_STEPS, 150,
             init="timepillars_c1", overrides={"optim": PP_MORE_OPTIM, "cycle": TP_MAIN_CYCLE}),

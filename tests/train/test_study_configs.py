@@ -81,9 +81,9 @@ def test_timepillars_variants_follow_the_protocol(study, tmp_path):
         assert cfg["transfer"]["init_from"] == str(tmp_path / f"{start}-s1" / "best.safetensors")
         frozen = ["encoder"] if name == "timepillars_c3" else ["encoder", "dense.backbone.blocks"]
         assert cfg["transfer"]["freeze"] == frozen, name
-        # trained for streams that do not end (the shipped cycle; the main second and third cosines from a cold
-        # state too), tested over the paper's 3 scans
-        k_min = 0 if name in ("timepillars_conv", "timepillars_c3") else 1
+        # trained for streams that do not end (the shipped cycle, k in [0, 10]; the first cosine as it was
+        # trained, without cold starts), tested over the paper's 3 scans
+        k_min = 1 if name == "timepillars_c1" else 0
         assert (cfg["cycle"]["k_min"], cfg["cycle"]["k_max"], cfg["eval"]["past_scans"]) == (k_min, 10, 2)
     assert resolved(study, "timepillars_conv", tmp_path)["optim"]["lr"] == 0.001
     assert resolved(study, "timepillars_c3", tmp_path)["optim"]["lr"] == 0.0005

@@ -48,7 +48,8 @@ class ScheduleConfig(ConfigModel):
 class CycleConfig(ConfigModel):
     """The recurrent training cycle (paper section 4.2): k past scans warm the memory up, then the keyframe."""
 
-    k_min: int = Field(1, ge=0, le=100, description="fewest past scans drawn per step")
+    k_min: int = Field(0, ge=0, le=100, description="fewest past scans drawn per step (0: some keyframes meet a "
+                       "cold state, as the first scan after a reset does in `tp run`)")
     k_max: int = Field(10, ge=0, le=100, description="most past scans drawn per step (ZOD has 10)")
     grad_steps: int | None = Field(1, ge=1, description="scans backpropagated through (the last m); None: all "
                                    "(full BPTT); 1: the graph is cut at the warm-up, memory does not grow with k")

@@ -535,7 +535,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     from study_report import write_report  # benchmarks/study_report.py
 
-    return write_report(args.root, VARIANTS, args.write_docs, hz=args.hz, heldout=HELDOUT_SENSOR)
+    return write_report(args.root, VARIANTS, args.write_docs, hz=args.hz, heldout=HELDOUT_SENSOR, lineage=lineage)
 
 
 if __name__ == "__main__":

@@ -13,7 +13,7 @@ import io
 import json
 import platform
 import statistics
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -67,9 +67,16 @@ def row(label: str, results: list[dict[str, Any]], keys: Sequence[Sequence[str]]
     return "| " + " | ".join([name, *pre, *(cell(results, k) for k in keys), *extra]) + " |"
 
 
-def budget(results: list[dict[str, Any]]) -> str:
+def budget(results: list[dict[str, Any]], chain: Sequence[list[dict[str, Any]]] = ()) -> str:
+    """Steps / minutes of the variant (seed 0), then of it with the variants it starts from (`chain`, each one's
+    results, oldest first, the variant's own last) when there are any."""
     t = results[0]["training"]
-    return f"{t['steps']} / {t['elapsed_min']:g}"
+    own = f"{t['steps']} / {t['elapsed_min']:g}"
+    if len(chain) < 2:
+        return own
+    steps = sum(r[0]["training"]["steps"] for r in chain)
+    minutes = sum(r[0]["training"]["elapsed_min"] for r in chain)
+    return f"{own} ({steps} / {minutes:.1f} with its starts)"
 
 
 SUMMARY = (("NDS",), ("mATE",), ("mASE",), ("mAOE",), ("mAP",))
@@ -77,21 +84,25 @@ SUMMARY_NDS_FIRST = (("NDS",), ("mAP",), ("mATE",), ("mASE",), ("mAOE",))
 PER_CLASS = tuple(("classes", c, "AP") for c in CLASSES)
 
 
-def table3(res: dict[str, list[dict[str, Any]]], labels: dict[str, str], hz: dict[str, Any]) -> list[str]:
+def table3(res: dict[str, list[dict[str, Any]]], labels: dict[str, str], hz: dict[str, Any],
+           lineage: Callable[[str], list[str]] | None = None) -> list[str]:
+    """Table 3; `lineage(name)` (the variants a main model starts from, then itself) adds the totals."""
     head = ["| Model | NDS | mATE | mASE | mAOE | mAP | AP Vehicle | AP Vuln. vehicle | AP Pedestrian "
-            "| Hz lite-120m | Hz zod-120m | steps / min |", "|" + " --- |" * 1 + " ---: |" * 11]
+            "| Hz lite-120m | Hz zod-120m | steps / min (with the variants it starts from) |",
+            "|" + " --- |" * 1 + " ---: |" * 11]
     lines = ["### Table 3: the main models (test split)", "", *head]
     for name in ("pointpillars", "mf_pointpillars", "timepillars_conv"):
         if name in res:
+            chain = [res[n] for n in lineage(name)] if lineage and all(n in res for n in lineage(name)) else []
             h = hz.get(labels_model(name), {})
             lines.append(row(labels[name], res[name], SUMMARY + PER_CLASS,
-                             [_hz(h, "lite-120m"), _hz(h, "zod-120m"), budget(res[name])]))
-    lines += ["", "### Table 3b: TimePillars motion variants at the ablation budget (test split)", "",
-              "| Model | NDS | mATE | mASE | mAOE | mAP | AP Vehicle | AP Vuln. vehicle | AP Pedestrian "
-              "| steps / min |", "| --- |" + " ---: |" * 9]
-    for name in ("abl_conv", "abl_interpolation", "abl_preprocessing"):
-        if name in res:
-            lines.append(row(labels[name], res[name], SUMMARY + PER_CLASS, [budget(res[name])]))
+                             [_hz(h, "lite-120m"), _hz(h, "zod-120m"), budget(res[name], chain)]))
+    motion = [row(labels[name], res[name], SUMMARY + PER_CLASS, [budget(res[name])])
+              for name in ("abl_conv", "abl_interpolation", "abl_preprocessing") if name in res]
+    if motion:  # Table 3b only once one of its variants is finished
+        lines += ["", "### Table 3b: TimePillars motion variants at the ablation budget (test split)", "",
+                  "| Model | NDS | mATE | mASE | mAOE | mAP | AP Vehicle | AP Vuln. vehicle | AP Pedestrian "
+                  "| steps / min |", "| --- |" + " ---: |" * 9, *motion]
     return lines
 
 
@@ -226,7 +237,7 @@ def measure_hz(root: Path, frames: int = 6, threads: int = 2) -> dict[str, Any]:
 
 
 def write_report(root: Path, variants: Sequence[Any], docs: Path | None, hz: bool = False,
-                 heldout: str = "vlp32c") -> int:
+                 heldout: str = "vlp32c", lineage: Callable[[str], list[str]] | None = None) -> int:
     labels = {v.name: v.label for v in variants}
     res = load_results(root, variants)
     if not res:
@@ -235,7 +246,7 @@ def write_report(root: Path, variants: Sequence[Any], docs: Path | None, hz: boo
     timing = measure_hz(root) if hz else (json.loads((root / HZ_FILE).read_text())
                                           if (root / HZ_FILE).is_file() else {})
     blocks = [
-        table3(res, labels, timing),
+        table3(res, labels, timing, lineage),
         table_ood(res, labels, heldout),
         small_table("### Table 1: where the memory sits (ablation budget, test split)", res, labels,
                     ("abl_before_backbone", "abl_conv"), ("GRU",),
@@ -249,7 +260,7 @@ def write_report(root: Path, variants: Sequence[Any], docs: Path | None, hz: boo
     ]
     lines = [SECTION, ""]
     for block in blocks:
-        if any(line.startswith("| ") and not line.startswith("| Model") for line in block):
+        if any(line.startswith("| ") and not line.startswith(("| Model", "| ---")) for line in block):
             lines.extend([*block, ""])  # a table without a finished row is left out
     docs_dir = (docs.parent if docs else root)
     plot_bins(res, labels, docs_dir / "study_bins.png")

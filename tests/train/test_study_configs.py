@@ -197,3 +197,22 @@ def test_run_seconds_adds_the_segments_of_old_resumes(study):
     assert study.run_seconds(rows) == 29.0
     assert study.run_seconds([{"step": 1, "elapsed_s": 5.0}, {"step": 2, "elapsed_s": 7.5}]) == 7.5  # carried over
     assert study.run_seconds([]) == 0.0
+
+
+def test_table3_budget_adds_the_variants_a_model_starts_from(study):
+    """Table 3's budget cell: the variant's own steps / minutes, then the totals over its lineage."""
+    import study_report
+
+    bins = {b: {c: 0.1 for c in study_report.CLASSES} for b in study_report.BINS}
+    res = {name: [_result(0.4, bins)] for name in ("pointpillars_base", "pointpillars_c2", "pointpillars")}
+    res["pointpillars_base"][0]["training"] = {"steps": 6000, "elapsed_min": 150.5}
+    res["pointpillars_c2"][0]["training"] = {"steps": 6000, "elapsed_min": 120.0}
+    res["pointpillars"][0]["training"] = {"steps": 4000, "elapsed_min": 100.25}
+    def pp_row(*lineage):
+        rows = study_report.table3(res, {"pointpillars": "PointPillars"}, {}, *lineage)
+        return next(line for line in rows if line.startswith("| PointPillars |"))
+
+    assert pp_row(study.lineage).endswith("| 4000 / 100.25 (16000 / 370.8 with its starts) |")
+    assert pp_row().endswith("| 4000 / 100.25 |")
+    del res["pointpillars_c2"]  # an unfinished start: no total rather than a short one
+    assert pp_row(study.lineage).endswith("| 4000 / 100.25 |")

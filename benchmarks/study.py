@@ -230,13 +230,21 @@ def run_lock(root: Path, name: str) -> Iterator[None]:
         yield
 
 
+def finished(run_dir: Path) -> dict[str, Any] | None:
+    """A finished run's test result (its test.json, written last and atomically), or None."""
+    test_file = run_dir / "test.json"
+    if not test_file.is_file():
+        return None
+    print(f"[study] {run_dir.name}: done ({test_file})", flush=True)
+    return json.loads(test_file.read_text())
+
+
 def run_variant(v: Variant, seed: int, root: Path, progress: bool) -> dict[str, Any]:
-    test_file = root / v.run_name(seed) / "test.json"
-    if test_file.is_file():
-        # a finished run needs no lock: test.json is its last file, written atomically. Reading it under the
-        # lock made a second process stop on a finished parent the first one was only checking.
-        print(f"[study] {v.run_name(seed)}: done ({test_file})", flush=True)
-        return json.loads(test_file.read_text())
+    # a finished run is read without its lock: under it, a second process stopped on a finished parent that the
+    # first one was only checking
+    done = finished(root / v.run_name(seed))
+    if done is not None:
+        return done
     with run_lock(root, v.run_name(seed)):
         return _run_variant(v, seed, root, progress)
 
@@ -246,9 +254,9 @@ def _run_variant(v: Variant, seed: int, root: Path, progress: bool) -> dict[str,
 
     run_dir = root / v.run_name(seed)
     test_file = run_dir / "test.json"
-    if test_file.is_file():  # finished by another process while this one waited to start
-        print(f"[study] {v.run_name(seed)}: done ({test_file})", flush=True)
-        return json.loads(test_file.read_text())
+    done = finished(run_dir)  # finished by another process since run_variant looked
+    if done is not None:
+        return done
     cfg = train_config(v, seed, root)
     if not trained(run_dir, v.steps):
         start = cfg.get("transfer", {}).get("init_from")

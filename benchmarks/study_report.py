@@ -93,7 +93,8 @@ def table3(res: dict[str, list[dict[str, Any]]], labels: dict[str, str], hz: dic
     lines = ["### Table 3: the main models (test split)", "", *head]
     for name in ("pointpillars", "mf_pointpillars", "timepillars_conv"):
         if name in res:
-            chain = [res[n] for n in lineage(name)] if lineage and all(n in res for n in lineage(name)) else []
+            starts = lineage(name) if lineage else []
+            chain = [res[n] for n in starts] if all(n in res for n in starts) else []
             h = hz.get(labels_model(name), {})
             lines.append(row(labels[name], res[name], SUMMARY + PER_CLASS,
                              [_hz(h, "lite-120m"), _hz(h, "zod-120m"), budget(res[name], chain)]))

@@ -171,7 +171,7 @@ class _Run:
             raise TrainError(f"train_data / val_data: {exc}") from None
         self.skipped_frames = 0  # unreadable frames replaced so far (datasets read from disk)
         self.elapsed_before = 0.0  # seconds the processes before a resume trained (to its checkpoint)
-        self._start = time.perf_counter()
+        self._start = time.perf_counter()  # this process's clock: fit() restarts it; max_minutes bounds it
         self.k_range = (cfg.cycle.k_min, cfg.cycle.k_max) if self.model.state_kind == "hidden" else (0, 0)
         self.transfer_report: dict[str, Any] | None = None
         if cfg.transfer.init_from and not resume:
@@ -305,8 +305,7 @@ class _Run:
 
             tdist.barrier()
         bar = _bar(cfg.steps, "train", self.progress, initial=self.step)
-        start, last_eval, out_of_time = time.perf_counter(), None, False
-        self._start = start  # max_minutes bounds this process; elapsed_s counts the run's time over resumes
+        self._start, last_eval, out_of_time = time.perf_counter(), None, False
         window = {"loss": 0.0, "n": 0, "data": 0.0, "compute": 0.0, "samples": 0}
         while self.step < cfg.steps:
             epoch, position = self._epoch_position()
@@ -340,7 +339,7 @@ class _Run:
                                     sps=f"{record['samples_per_s']:.1f}")
                     self._record(record)
                     window = {"loss": 0.0, "n": 0, "data": 0.0, "compute": 0.0, "samples": 0}
-                out_of_time = self._out_of_time(start)
+                out_of_time = self._out_of_time()
                 done = self.step >= cfg.steps or out_of_time
                 if self.step % cfg.eval.every == 0 or done:
                     last_eval = self._evaluate()
@@ -362,11 +361,11 @@ class _Run:
         """Seconds of training in the run so far: this process's and those before its resume."""
         return self.elapsed_before + time.perf_counter() - self._start
 
-    def _out_of_time(self, start: float) -> bool:
+    def _out_of_time(self) -> bool:
         """Whether max_minutes has passed; under DDP rank 0's clock decides for every rank."""
         if self.cfg.max_minutes is None:
             return False
-        late = time.perf_counter() - start > 60 * self.cfg.max_minutes
+        late = time.perf_counter() - self._start > 60 * self.cfg.max_minutes
         if self.dist.distributed:
             import torch.distributed as tdist
 

@@ -2,6 +2,8 @@
 
     python benchmarks/bench_world_probes.py --world v1 --scenes 6 --depth-scenes 6     # a small run, minutes
     python benchmarks/bench_world_probes.py --weights pointpillars-lite-120m-synth-v1 --skip-depth --no-docs
+    python benchmarks/bench_world_probes.py --weights pointpillars-lite-120m-synth-v2 --trained-world \
+        --export runs/candidate-export --skip-depth --no-docs    # candidate weights (a `tp export` folder) beside
 
 On test keyframes of the synthetic world (`--world`: a dataset preset of `tp show synthetic`), each
 after S - 1 past scans (`--scans-per-frame`, 3 as `tp data synthetic-drive --scans-per-frame 3`):
@@ -64,18 +66,21 @@ class Detection(NamedTuple):
 
 
 class Model:
-    """One shipped model, exported and loaded, with its two post-processing settings."""
+    """One model, loaded from its export folder, with its two post-processing settings: shipped weights are
+    exported through the ship gate into `folder` first; an `--export` folder (`tp export`'s) is read as it is."""
 
-    def __init__(self, name: str, folder: Path, args: argparse.Namespace) -> None:
+    def __init__(self, name: str | None, folder: Path, args: argparse.Namespace) -> None:
         from tp_plugin.export import export
         from tp_plugin.postprocess import PostprocessConfig
-        from tp_plugin.pretrained_index import get_weights
         from tp_plugin.runtime import StreamingDetector
 
-        entry = get_weights(name)
-        export(entry.build(), folder, preset=entry.preset, checkpoint=entry.path, weights=entry.name,
-               parity_steps=args.parity_steps)
-        self.name, self.model = name, entry.model
+        if name is not None:
+            from tp_plugin.pretrained_index import get_weights
+
+            entry = get_weights(name)
+            export(entry.build(), folder, preset=entry.preset, checkpoint=entry.path, weights=entry.name,
+                   parity_steps=args.parity_steps)
+        self.name = name if name is not None else folder.name
         self.detector = StreamingDetector(folder, threads=args.threads)
         self.floor = PostprocessConfig(score_threshold=args.eval_floor)
         self.display = PostprocessConfig(score_threshold=args.score_threshold)
@@ -294,6 +299,9 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--weights", action="append", metavar="NAME",
                         help="weights to run (repeatable; default: every entry of the weights index)")
+    parser.add_argument("--export", action="append", type=Path, default=[], metavar="DIR",
+                        help="also run this `tp export` folder (repeatable; e.g. candidate weights before they ship), "
+                             "named by the folder's name")
     parser.add_argument("--world", default="paper", help="synthetic dataset preset (default paper; v1: the v1 world)")
     parser.add_argument("--trained-world", action="store_true",
                         help="instead of --world: the world the weights were trained on (their train_data, test "
@@ -327,9 +335,11 @@ def main(argv: list[str] | None = None) -> int:
 
     args = parse(argv)
     known = [w.name for w in list_weights()]
-    names = args.weights or known
+    names = args.weights or ([] if args.export else known)
     if any(n not in known for n in names):
         raise SystemExit(f"unknown weights in {names}; the index has {', '.join(known)}")
+    if args.trained_world and not names:
+        raise SystemExit("--trained-world reads the world from --weights: name the weights whose world to use")
     args.trained_world = trained_world(names) if args.trained_world else None
     import torch
 
@@ -341,7 +351,12 @@ def main(argv: list[str] | None = None) -> int:
 
     with tempfile.TemporaryDirectory(prefix="bench-world-probes-") as tmp:
         models = [Model(name, Path(tmp) / name, args) for name in names]
-        log(f"exported {', '.join(names)}")
+        for folder in args.export:
+            try:
+                models.append(Model(None, folder, args))
+            except (OSError, ValueError) as exc:  # ManifestError is a ValueError: the folder, what is wrong
+                raise SystemExit(f"--export: {exc}") from None
+        log(f"exported {', '.join(names)}; loaded {', '.join(map(str, args.export)) or 'no other folder'}")
         probes = run_probes(models, args, log)
         t_probes = time.perf_counter() - t0
         text = probe_table(models, probes, args.score_threshold)

@@ -73,8 +73,10 @@ class Variant:
     seeds: tuple[int, ...] = (0,)
     overrides: dict[str, Any] = field(default_factory=dict)
     init: str | None = None  # a variant whose best weights (same seed) this one starts from, nothing frozen
+    init_weights: str | None = None  # or shipped weights (a SHIPPED name): runs of the study lost with a machine
     freeze: tuple[str, ...] = FREEZE  # TimePillars: the modules kept as its start left them
     data: dict[str, Any] = field(default_factory=dict)  # merged into the config's "data" section
+    world: dict[str, Any] = field(default_factory=dict)  # merged into "train_data" only: val and test keep the world
 
     def run_name(self, seed: int) -> str:
         return self.name if seed == 0 else f"{self.name}-s{seed}"
@@ -104,6 +106,16 @@ TP_C3_OPTIM = {**PP_MORE_OPTIM, "lr": 0.0005}
 """The third cosine trains the backbone's blocks too: half the second's peak rate, so that the PointPillars
 features the head was fitted to move slowly."""
 ABLATION_STEPS = 1200  # every ablation row, its own conv reference included
+NEG_STEPS = 2000
+LONG_STEPS = 12000
+NEG_WORLD = {"clutter": 1.5, "scenes": [{"type": k, "weight": w, "empty": 0.15} for k, w in
+                                        (("street", 0.3), ("junction", 0.3), ("parking_lot", 0.15),
+                                         ("open_area", 0.13), ("plaza", 0.12))]}
+"""The training world of the negatives cosine: the default scene kinds and shares, 1.5x the static clutter and
+15% of scenes with no road user (the default 4%). The shipped PointPillars v2 gave 3.3 boxes a frame at score
+>= 0.3 on 12 test scenes rendered without road users, 26 of 40 Pedestrian boxes on bollards, bins, poles and
+trees, Vehicle boxes on trailers and bushes: props the detector had met too seldom without a road user
+beside them. Val and test stay on the default world."""
 
 VARIANTS: tuple[Variant, ...] = (
     # the three main models: `tp train`'s shipped lite-120m configs (PointPillars' unchanged)
@@ -133,8 +145,28 @@ VARIANTS: tuple[Variant, ...] = (
     # a third cosine that also trains the backbone's blocks (the encoder stays frozen): the second one ended at
     # test mAP 0.316 against PointPillars' 0.324, its val mAP flat over its second half (0.342 at 1,500 and
     # 3,000), with only the projection, memory, upsampling and head to adapt to the 16-channel state
+    # (its first run, from timepillars_conv's run folder, was lost with the machine at step ~1,800: it starts from
+    # the shipped file of the same weights)
     Variant("timepillars_c3", "timepillars", "TimePillars, third cosine, backbone trained", (), MAIN_TP_STEPS, 300,
-            init="timepillars_conv", freeze=("encoder",), overrides={"optim": TP_C3_OPTIM, "cycle": TP_MAIN_CYCLE}),
+            init_weights="timepillars-lite-120m-synth-v2", freeze=("encoder",),
+            overrides={"optim": TP_C3_OPTIM, "cycle": TP_MAIN_CYCLE}),
+    # the study's runs before this one were lost with a machine (their records are docs/study.md and the
+    # weights index): it starts from the shipped PointPillars v2 file, trained as `pointpillars` above
+    Variant("pointpillars_neg", "pointpillars", "PointPillars, negatives cosine (more clutter, empty scenes)", (),
+            NEG_STEPS, 120, init_weights="pointpillars-lite-120m-synth-v2", world=NEG_WORLD,
+            data={"sparse_boxes": "background"},
+            overrides={"optim": {**PP_MORE_OPTIM, "lr": 0.0005}, "eval": {"every": 1000, "frames": 60},
+                       "schedule": {"type": "cosine", "warmup_steps": 100, "min_lr_ratio": 0.01},
+                       "checkpoint": {"every": 200, "keep_last": 3}}),
+    # a long cosine from it on the same world, over twice the scenes: the negatives cosine moved val and test mAP
+    # by +0.01 in 2,000 steps (7 minutes at 0.2 s a step on a quiet machine) and the boxes on empty scenes not at
+    # all: at the display threshold its calibrated val boxes are 52% (Pedestrian) and 71% (Vehicle) true, so
+    # the empty scenes' boxes are its ordinary false positives, and fewer of them takes a better detector
+    Variant("pointpillars_long", "pointpillars", "PointPillars, long cosine (negatives world)", (), LONG_STEPS, 180,
+            init="pointpillars_neg", world={**NEG_WORLD, "num_frames": 8000}, data={"sparse_boxes": "background"},
+            overrides={"optim": PP_MORE_OPTIM, "eval": {"every": 3000, "frames": 60},
+                       "schedule": {"type": "cosine", "warmup_steps": 200, "min_lr_ratio": 0.01},
+                       "checkpoint": {"every": 500, "keep_last": 3}}),
     # ablations at one shorter budget, in the order they run: Table 2 (aux task), Table 1 (GRU placement),
     # the motion rows of Table 3b, then Table 2's no-warp starts (their time cap is 40 minutes: other work shared
     # the 2 cores while they trained; the step budget is the same 1,200 as every ablation's)
@@ -180,11 +212,21 @@ def timepillars_model(v: Variant) -> dict[str, Any]:
 
 
 def lineage(name: str) -> list[str]:
-    """The variants `name` starts from (its `init`; TimePillars: the main PointPillars), in training order,
-    then `name` itself."""
+    """The variants `name` starts from (its `init`, or the variant its `init_weights` were shipped from;
+    TimePillars: the main PointPillars), in training order, then `name` itself."""
     v = BY_NAME[name]
-    first = v.init or ("pointpillars" if v.model == "timepillars" else None)
+    first = v.init or (SHIPPED[v.init_weights][0] if v.init_weights else None) or (
+        "pointpillars" if v.model == "timepillars" else None)
     return [*(lineage(first) if first else []), name]
+
+
+def start_weights(v: Variant, seed: int, root: Path) -> Path | None:
+    """The weights file a variant starts from: its `init` run's best weights (same seed) or its `init_weights`."""
+    if v.init_weights is not None:
+        from tp_plugin.pretrained_index import get_weights
+
+        return get_weights(v.init_weights).path
+    return None if v.init is None else root / BY_NAME[v.init].run_name(seed) / "best.safetensors"
 
 
 def train_config(v: Variant, seed: int, root: Path) -> dict[str, Any]:
@@ -197,12 +239,14 @@ def train_config(v: Variant, seed: int, root: Path) -> dict[str, Any]:
     cfg.update(steps=v.steps, max_minutes=v.max_minutes, seed=seed, threads=STUDY_THREADS)
     if v.data:
         cfg["data"] = {**cfg.get("data", {}), **v.data}
-    if v.init is not None:
-        start = root / BY_NAME[v.init].run_name(seed) / "best.safetensors"
+    if v.world:
+        cfg["train_data"] = {**cfg["train_data"], **v.world}
+    start = start_weights(v, seed, root)
+    if start is not None:
         cfg["transfer"] = {"init_from": str(start), "freeze": []}
     if v.model == "timepillars":
         cfg["model"] = timepillars_model(v)
-        pp = root / BY_NAME[lineage(v.name)[-2]].run_name(seed) / "best.safetensors"
+        pp = start if v.init_weights else root / BY_NAME[lineage(v.name)[-2]].run_name(seed) / "best.safetensors"
         cfg["transfer"] = {"init_from": str(pp), "freeze": list(v.freeze)}
         # the shipped cycle (k in [1, 10] past scans warm the memory, then the annotated keyframe); the val
         # and test keyframes are streamed over SCANS - 1 past scans, as the paper's Table 3 compares
@@ -285,19 +329,20 @@ def _run_variant(v: Variant, seed: int, root: Path, progress: bool) -> dict[str,
     return result
 
 
-def split_configs(train_data: dict[str, Any]) -> dict[str, dict[str, Any]]:
-    """The dataset config of each evaluation split, from the run's training data config:
-    "test" (the training world's test scenes), "heldout_sensor" (the same scenes seen by HELDOUT_SENSOR
-    only, a preset the training configs leave out) and "v1_world" (the first world's test split)."""
+def split_configs(val_data: dict[str, Any], train_data: dict[str, Any] | None = None) -> dict[str, dict[str, Any]]:
+    """The dataset config of each evaluation split, from the run's val data config (the world of its val and
+    test; a variant's `world` changes only what it trains on): "test" (that world's test scenes),
+    "heldout_sensor" (the same scenes seen by HELDOUT_SENSOR only, a preset no training config may name) and
+    "v1_world" (the first world's test split)."""
     from tp_plugin.registries import DATASETS, load_builtins
 
     load_builtins()
-    trained_on = [c.get("preset") for c in train_data.get("sensors", [])]
-    if HELDOUT_SENSOR in trained_on:
-        raise SystemExit(f"[study] the training data includes {HELDOUT_SENSOR!r}: no sensor is held out")
-    test = {**train_data, "split": "test", "num_frames": TEST_FRAMES}
+    for data in (val_data, train_data or {}):
+        if HELDOUT_SENSOR in [c.get("preset") for c in data.get("sensors", [])]:
+            raise SystemExit(f"[study] the training or val data includes {HELDOUT_SENSOR!r}: no sensor is held out")
+    test = {**val_data, "split": "test", "num_frames": TEST_FRAMES}
     v1 = {**DATASETS.preset_config("synthetic", "v1"), "type": "synthetic", "split": "test",
-          "num_frames": TEST_FRAMES, "seed": train_data.get("seed", 0)}
+          "num_frames": TEST_FRAMES, "seed": val_data.get("seed", 0)}
     return {"test": test, "heldout_sensor": {**test, "sensors": [{"preset": HELDOUT_SENSOR}]}, "v1_world": v1}
 
 
@@ -334,7 +379,7 @@ def evaluate_test(run_dir: Path) -> dict[str, Any]:
     load_weights(model, run_dir / CALIBRATED)
     model.eval()
     splits: dict[str, Any] = {}
-    for name, data in split_configs(resolved["train_data"]).items():
+    for name, data in split_configs(resolved["val_data"], resolved["train_data"]).items():
         dataset = DATASETS.build(data)
         cache = RenderCache(dataset, Path(cfg.data.cache_dir or default_cache_dir()), cfg.data.cache_margin)
         t0 = time.perf_counter()

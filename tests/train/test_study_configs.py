@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from tp_plugin.pretrained_index import get_weights
 from tp_plugin.registries import MODELS, load_builtins
 from tp_plugin.train.config import resolve_config_path, train_config_dict, validate_train_config
 
@@ -36,7 +37,7 @@ def resolved(study, name: str, root: Path, seed: int = 0) -> dict:
 def test_every_variant_is_a_valid_train_config(study, tmp_path):
     load_builtins()
     names = [v.name for v in study.VARIANTS]
-    assert len(set(names)) == len(names) == 14
+    assert len(set(names)) == len(names) == 16
     for name in names:
         cfg = resolved(study, name, tmp_path)
         assert cfg["steps"] == study.BY_NAME[name].steps and cfg["train_data"]["split"] == "train"
@@ -68,6 +69,29 @@ def test_pointpillars_is_the_shipped_config(study, tmp_path):
     assert mf["data"]["sparse_boxes"] == "background" and mf["optim"]["lr"] == 0.001
 
 
+def test_a_variant_starts_from_shipped_weights_and_trains_on_its_own_world(study, tmp_path):
+    from tp_plugin.registries import DATASETS
+
+    load_builtins()
+    neg = resolved(study, "pointpillars_neg", tmp_path)
+    shipped = get_weights("pointpillars-lite-120m-synth-v2")
+    assert neg["transfer"] == {"init_from": str(shipped.path), "freeze": []}  # the file, not a lost run folder
+    # its lineage goes through the variant those weights were shipped from
+    assert study.lineage("pointpillars_neg") == [*study.lineage("pointpillars"), "pointpillars_neg"]
+    train, val = DATASETS.build(neg["train_data"]).settings, DATASETS.build(neg["val_data"]).settings
+    assert train.clutter == 1.5 and {k.empty for k in train.scenes} == {0.15}
+    main = resolved(study, "pointpillars", tmp_path)
+    assert val == DATASETS.build(main["val_data"]).settings  # val (and so test) keep the main models' world
+    assert train.sensors == val.sensors and [k.type_name for k in train.scenes] == [k.type_name for k in val.scenes]
+    # the test splits are drawn from the val world: the same scenes as the main PointPillars' test
+    assert study.split_configs(neg["val_data"], neg["train_data"]) == study.split_configs(main["val_data"])
+    # the long cosine continues it on the same world over more scenes
+    long = resolved(study, "pointpillars_long", tmp_path)
+    assert long["transfer"] == {"init_from": str(tmp_path / "pointpillars_neg" / "best.safetensors"), "freeze": []}
+    assert {**long["train_data"], "num_frames": 0} == {**neg["train_data"], "num_frames": 0}
+    assert long["train_data"]["num_frames"] == 8000 and long["val_data"] == neg["val_data"]
+
+
 def test_timepillars_variants_follow_the_protocol(study, tmp_path):
     load_builtins()
     main = resolved(study, "timepillars_conv", tmp_path, seed=1)
@@ -78,7 +102,11 @@ def test_timepillars_variants_follow_the_protocol(study, tmp_path):
         # every TimePillars starts from the main PointPillars, the main one's second cosine from its first
         # and the third cosine from the second (the one that also trains the backbone's blocks)
         start = {"timepillars_conv": "timepillars_c1", "timepillars_c3": "timepillars_conv"}.get(name, "pointpillars")
-        assert cfg["transfer"]["init_from"] == str(tmp_path / f"{start}-s1" / "best.safetensors")
+        if name == "timepillars_c3":  # the shipped file of timepillars_conv's weights (its run folder was lost)
+            assert cfg["transfer"]["init_from"] == str(get_weights("timepillars-lite-120m-synth-v2").path)
+            assert study.SHIPPED["timepillars-lite-120m-synth-v2"][0] == start
+        else:
+            assert cfg["transfer"]["init_from"] == str(tmp_path / f"{start}-s1" / "best.safetensors")
         frozen = ["encoder"] if name == "timepillars_c3" else ["encoder", "dense.backbone.blocks"]
         assert cfg["transfer"]["freeze"] == frozen, name
         # trained for streams that do not end (the shipped cycle, k in [0, 10]; the first cosine as it was
@@ -105,8 +133,9 @@ def test_evaluation_splits_hold_a_sensor_out_and_reach_the_first_world(study, tm
 
     load_builtins()
     for name in ("pointpillars", "mf_pointpillars", "timepillars_conv"):
-        train_data = resolved(study, name, tmp_path)["train_data"]
-        splits = study.split_configs(train_data)
+        cfg = resolved(study, name, tmp_path)
+        train_data = cfg["train_data"]
+        splits = study.split_configs(cfg["val_data"], train_data)
         assert set(splits) == {"test", "heldout_sensor", "v1_world"}
         test, held, v1 = (DATASETS.build(splits[k]) for k in ("test", "heldout_sensor", "v1_world"))
         assert test.settings.split == held.settings.split == v1.settings.split == "test"
@@ -115,8 +144,10 @@ def test_evaluation_splits_hold_a_sensor_out_and_reach_the_first_world(study, tm
         assert {held.sensor_config(held.scene_id(i)).preset for i in range(5)} == {study.HELDOUT_SENSOR}
         assert test.scene_id(3) == held.scene_id(3)  # the same scenes, another sensor
         assert [k.type_name for k in v1.settings.scenes] == ["corridor"] and not v1.settings.sensors
-    with pytest.raises(SystemExit, match="no sensor is held out"):
-        study.split_configs({"type": "synthetic", "split": "train", "sensors": [{"preset": study.HELDOUT_SENSOR}]})
+    held_out = {"type": "synthetic", "split": "train", "sensors": [{"preset": study.HELDOUT_SENSOR}]}
+    for val, train in ((held_out, None), ({"type": "synthetic", "split": "val"}, held_out)):
+        with pytest.raises(SystemExit, match="no sensor is held out"):
+            study.split_configs(val, train)
 
 
 def _result(nds: float, bins: dict) -> dict:

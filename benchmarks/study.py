@@ -37,6 +37,8 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as a script from a checkout
     sys.path.insert(0, str(ROOT))
 
+from study_archive import archive_run  # noqa: E402  (benchmarks/study_archive.py)
+
 from tp_plugin.atomic import write_text_atomic  # noqa: E402
 from tp_plugin.train.calibrate import CALIBRATED  # noqa: E402
 
@@ -325,7 +327,8 @@ def _run_variant(v: Variant, seed: int, root: Path, progress: bool) -> dict[str,
     result["variant"] = {"name": v.name, "seed": seed, "label": v.label, "tables": list(v.tables),
                          "steps_planned": v.steps, "max_minutes": v.max_minutes}
     write_text_atomic(test_file, json.dumps(result, indent=2) + "\n")
-    print(f"[study] {v.run_name(seed)}: test NDS {result['NDS']:.3f} mAP {result['mAP']:.3f}", flush=True)
+    print(f"[study] {v.run_name(seed)}: test NDS {result['NDS']:.3f} mAP {result['mAP']:.3f} (record: "
+          f"{archive_run(run_dir, root)})", flush=True)
     return result
 
 
@@ -521,6 +524,7 @@ def calibrate_variants(names: list[str], seeds: list[int] | None, root: Path) ->
                 result["variant"] = old["variant"]
                 result["uncalibrated"] = {k: old[k] for k in ("NDS", "mAP", "mATE", "mASE", "mAOE")}
                 write_text_atomic(test_file, json.dumps(result, indent=2) + "\n")
+                archive_run(run_dir, root)
                 print(f"[study] {run_dir.name}: calibrated, test NDS {result['NDS']:.3f} mAP {result['mAP']:.3f} "
                       f"(uncalibrated {old['NDS']:.3f} / {old['mAP']:.3f})", flush=True)
     return 0

@@ -1,4 +1,5 @@
-"""The study's tables and plots, from the variants' test.json files (benchmarks/study.py report).
+"""The study's tables and plots, from the variants' test.json files (benchmarks/study.py report), or their
+records in git (study_archive) where a run folder is gone.
 
 Tables shaped like the paper's: Table 3 (main models, then the motion variants at the ablation
 budget), Table 1 (GRU placement), Table 2 (auxiliary task and warp start), Table 4 (AP per class
@@ -19,6 +20,8 @@ from typing import Any
 
 from docs_section import replace_section
 
+from study_archive import ARCHIVE, archived_runs, curves, read_record
+
 from tp_plugin.atomic import write_bytes_atomic, write_text_atomic
 
 CLASSES = ("Vehicle", "VulnerableVehicle", "Pedestrian")
@@ -27,14 +30,25 @@ SECTION = "## Results"
 HZ_FILE = "hz.json"
 
 
-def load_results(root: Path, variants: Sequence[Any]) -> dict[str, list[dict[str, Any]]]:
-    """Per variant name, the test.json of each finished seed (seed 0 first)."""
+def _runs_of(name: str, run_names: Sequence[str]) -> list[str]:
+    return sorted(r for r in run_names if r == name or r.startswith(f"{name}-s"))
+
+
+def load_results(root: Path, variants: Sequence[Any], archive: Path = ARCHIVE) -> dict[str, list[dict[str, Any]]]:
+    """Per variant name, the test.json of each finished seed (seed 0 first): from its run folder, or from the
+    study's record in git (study_archive) where the folder is gone."""
+    folders = [p.parent.name for p in root.glob("*/test.json")]
+    records = archived_runs(root, archive)
     out: dict[str, list[dict[str, Any]]] = {}
     for v in variants:
-        runs = sorted(p for p in root.glob(f"{v.name}*/test.json")
-                      if p.parent.name == v.name or p.parent.name.startswith(f"{v.name}-s"))
-        if runs:
-            out[v.name] = [json.loads(p.read_text()) for p in runs]
+        found = []
+        for run in _runs_of(v.name, sorted(set(folders) | set(records))):
+            if run in folders:
+                found.append(json.loads((root / run / "test.json").read_text()))
+            else:
+                found.append((read_record(root, run, archive) or {})["test"])
+        if found:
+            out[v.name] = found
     return out
 
 
@@ -72,6 +86,9 @@ def budget(results: list[dict[str, Any]], chain: Sequence[list[dict[str, Any]]] 
     results, oldest first, the variant's own last) when there are any."""
     t = results[0]["training"]
     own = f"{t['steps']} / {t['elapsed_min']:g}"
+    lost = results[0].get("lineage_training")  # a recovered record: its lineage's totals as docs/study.md had them
+    if len(chain) < 2 and lost:
+        return f"{own} ({lost['steps']} / {lost['elapsed_min']:.1f} with its starts)"
     if len(chain) < 2:
         return own
     steps = sum(r[0]["training"]["steps"] for r in chain)
@@ -189,7 +206,8 @@ def plot_bins(res: dict[str, list[dict[str, Any]]], labels: dict[str, str], out:
     _save(fig, out)
 
 
-def plot_curves(root: Path, names: Sequence[str], labels: dict[str, str], out: Path) -> None:
+def plot_curves(root: Path, names: Sequence[str], labels: dict[str, str], out: Path,
+                archive: Path = ARCHIVE) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -198,13 +216,11 @@ def plot_curves(root: Path, names: Sequence[str], labels: dict[str, str], out: P
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
     for name in names:
         path = root / name / "metrics.jsonl"
-        if not path.is_file():
+        curve = curves(path) if path.is_file() else (read_record(root, name, archive) or {}).get("curves")
+        if not curve:
             continue
-        rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-        tr = [r for r in rows if r.get("kind") == "train"]
-        ev = [r for r in rows if r.get("kind") == "eval"]
-        a.plot([r["step"] for r in tr], [r["loss_mean"] for r in tr], label=labels[name], lw=0.8)
-        b.plot([r["step"] for r in ev], [r["NDS"] for r in ev], marker="o", label=labels[name])
+        a.plot([r[0] for r in curve["train"]], [r[1] for r in curve["train"]], label=labels[name], lw=0.8)
+        b.plot([r[0] for r in curve["eval"]], [r[1] for r in curve["eval"]], marker="o", label=labels[name])
     a.set_xlabel("step")
     a.set_ylabel("training loss (mean over 10 steps)")
     a.set_yscale("log")
@@ -238,9 +254,10 @@ def measure_hz(root: Path, frames: int = 6, threads: int = 2) -> dict[str, Any]:
 
 
 def write_report(root: Path, variants: Sequence[Any], docs: Path | None, hz: bool = False,
-                 heldout: str = "vlp32c", lineage: Callable[[str], list[str]] | None = None) -> int:
+                 heldout: str = "vlp32c", lineage: Callable[[str], list[str]] | None = None,
+                 archive: Path = ARCHIVE) -> int:
     labels = {v.name: v.label for v in variants}
-    res = load_results(root, variants)
+    res = load_results(root, variants, archive)
     if not res:
         print(f"no finished variant under {root} (run `python benchmarks/study.py run` first)")
         return 1
@@ -265,7 +282,7 @@ def write_report(root: Path, variants: Sequence[Any], docs: Path | None, hz: boo
             lines.extend([*block, ""])  # a table without a finished row is left out
     docs_dir = (docs.parent if docs else root)
     plot_bins(res, labels, docs_dir / "study_bins.png")
-    plot_curves(root, [n for n in labels if n in res], labels, docs_dir / "study_curves.png")
+    plot_curves(root, [n for n in labels if n in res], labels, docs_dir / "study_curves.png", archive)
     lines += ["![mAP per distance bin](study_bins.png)", "", "![training curves](study_curves.png)", ""]
     missing = [n for n in labels if n not in res]
     if missing:

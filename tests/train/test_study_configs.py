@@ -247,3 +247,42 @@ def test_table3_budget_adds_the_variants_a_model_starts_from(study):
     assert pp_row().endswith("| 4000 / 100.25 |")
     del res["pointpillars_c2"]  # an unfinished start: no total rather than a short one
     assert pp_row(study.lineage).endswith("| 4000 / 100.25 |")
+
+
+def test_the_study_records_in_git_stand_in_for_lost_run_folders(study, tmp_path):
+    """A tested run's record (test.json, config, calibration, curves) is written beside the package; the report
+    reads a run folder first and the record where the folder is gone, as after a machine was lost."""
+    import study_archive
+    import study_report
+
+    root, archive = tmp_path / "runs" / "study-x", tmp_path / "records"
+    bins = {b: {c: 0.1 for c in study_report.CLASSES} for b in study_report.BINS}
+    for name, nds in (("pointpillars", 0.4), ("mf_pointpillars", 0.3)):
+        run = root / name
+        run.mkdir(parents=True)
+        (run / "test.json").write_text(json.dumps(_result(nds, bins)))
+        (run / "config.json").write_text(json.dumps({"steps": 10}))
+        rows = [{"kind": "train", "step": 5, "loss_mean": 2.0}, {"kind": "train", "step": 10, "loss_mean": 1.5},
+                {"kind": "eval", "step": 10, "NDS": nds, "mAP": nds - 0.01}]
+        (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+        path = study_archive.archive_run(run, root, archive)
+        assert path == archive / "study-x" / f"{name}.json"
+    record = study_archive.read_record(root, "pointpillars", archive)
+    assert record["config"] == {"steps": 10} and "calibration" not in record
+    assert record["curves"] == {"train": [[5, 2.0], [10, 1.5]], "eval": [[10, 0.4, 0.39]]}
+    # the folder of one run is gone, the other's test.json changed since: the folder wins where it exists
+    import shutil
+
+    shutil.rmtree(root / "pointpillars")
+    (root / "mf_pointpillars" / "test.json").write_text(json.dumps(_result(0.35, bins)))
+    res = study_report.load_results(root, study.VARIANTS, archive)
+    assert sorted(res) == ["mf_pointpillars", "pointpillars"]
+    assert res["pointpillars"][0]["NDS"] == 0.4 and res["mf_pointpillars"][0]["NDS"] == 0.35
+    assert study_archive.archived_runs(root, archive) == ["mf_pointpillars", "pointpillars"]
+    assert study_report.load_results(root, study.VARIANTS, tmp_path / "none") == {
+        "mf_pointpillars": [_result(0.35, bins)]}
+    # a recovered record carries its lineage's totals when the runs it started from are gone too
+    res["pointpillars"][0]["lineage_training"] = {"steps": 16000, "elapsed_min": 387.6}
+    rows = study_report.table3(res, {"pointpillars": "PointPillars", "mf_pointpillars": "MF"}, {}, study.lineage)
+    assert next(r for r in rows if r.startswith("| PointPillars |")).endswith(
+        "| 10 / 1 (16000 / 387.6 with its starts) |")

@@ -19,7 +19,6 @@ from pathlib import Path
 from typing import Any
 
 from docs_section import replace_section
-
 from study_archive import ARCHIVE, archived_runs, curves, read_record
 
 from tp_plugin.atomic import write_bytes_atomic, write_text_atomic

@@ -141,6 +141,20 @@ def table_ood(res: dict[str, list[dict[str, Any]]], labels: dict[str, str], held
     return lines
 
 
+def table_more(res: dict[str, list[dict[str, Any]]], variants: Sequence[Any]) -> list[str]:
+    """The finished variants outside the paper's tables (further cosines and the like), against the test split
+    and the two out-of-distribution splits, with their own budget."""
+    lines = ["### Further variants (not in the paper's tables; test split, calibrated)", "",
+             "| Model | NDS | mAP | mAOE | AP Vehicle | AP Vuln. vehicle | AP Pedestrian | mAP held-out sensor "
+             "| mAP first world (v1) | steps / min |", "| --- |" + " ---: |" * 9]
+    for v in variants:
+        if not v.tables and v.name in res:
+            keys = [("NDS",), ("mAP",), ("mAOE",), *PER_CLASS, ("splits", "heldout_sensor", "mAP"),
+                    ("splits", "v1_world", "mAP")]
+            lines.append(row(f"{v.label} (`{v.name}`)", res[v.name], keys, [budget(res[v.name])]))
+    return lines
+
+
 def labels_model(name: str) -> str:
     return {"pointpillars": "pointpillars", "mf_pointpillars": "mf_pointpillars"}.get(name, "timepillars")
 
@@ -274,6 +288,7 @@ def write_report(root: Path, variants: Sequence[Any], docs: Path | None, hz: boo
                     {"abl_conv_noaux": ["", "analytic"], "abl_conv": ["✓", "analytic"],
                      "abl_conv_nowarp_noaux": ["", "no warp"], "abl_conv_nowarp": ["✓", "no warp"]}),
         table4(res, labels),
+        table_more(res, variants),
     ]
     lines = [SECTION, ""]
     for block in blocks:

@@ -286,3 +286,15 @@ def test_the_study_records_in_git_stand_in_for_lost_run_folders(study, tmp_path)
     rows = study_report.table3(res, {"pointpillars": "PointPillars", "mf_pointpillars": "MF"}, {}, study.lineage)
     assert next(r for r in rows if r.startswith("| PointPillars |")).endswith(
         "| 10 / 1 (16000 / 387.6 with its starts) |")
+
+
+def test_variants_outside_the_paper_tables_get_a_table_of_their_own(study):
+    import study_report
+
+    bins = {b: {c: 0.1 for c in study_report.CLASSES} for b in study_report.BINS}
+    res = {name: [_result(nds, bins)] for name, nds in (("pointpillars", 0.4), ("pointpillars_neg", 0.45))}
+    res["pointpillars_neg"][0]["splits"] = {"heldout_sensor": {"mAP": 0.3}, "v1_world": {"mAP": 0.2}}
+    lines = study_report.table_more(res, study.VARIANTS)
+    rows = [line for line in lines if line.startswith("| ") and not line.startswith(("| Model", "| ---"))]
+    assert rows == [f"| {study.BY_NAME['pointpillars_neg'].label} (`pointpillars_neg`) | 0.450 | 0.450 | 0.100 "
+                    "| 0.450 | 0.450 | 0.450 | 0.300 | 0.200 | 10 / 1 |"]

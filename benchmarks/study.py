@@ -169,6 +169,13 @@ VARIANTS: tuple[Variant, ...] = (
             overrides={"optim": PP_MORE_OPTIM, "eval": {"every": 3000, "frames": 60},
                        "schedule": {"type": "cosine", "warmup_steps": 200, "min_lr_ratio": 0.01},
                        "checkpoint": {"every": 500, "keep_last": 3}}),
+    # MF PointPillars again, from the negatives cosine and on its world, twice the main MF's steps: the main one
+    # (3,000 steps) ended at test mAP 0.259, far below the PointPillars it starts from (its encoder's first layer
+    # starts afresh), and drew 6 unsupported boxes on an Ouster frame
+    Variant("mf_pointpillars_neg", "mf_pointpillars", "MF PointPillars, from the negatives cosine", (), 2 * MF_STEPS,
+            180, init="pointpillars_neg", world=NEG_WORLD, data={"sparse_boxes": "background"},
+            overrides={"optim": PP_MORE_OPTIM, "eval": {"every": 3000, "frames": 60},
+                       "checkpoint": {"every": 500, "keep_last": 3}}),
     # ablations at one shorter budget, in the order they run: Table 2 (aux task), Table 1 (GRU placement),
     # the motion rows of Table 3b, then Table 2's no-warp starts (their time cap is 40 minutes: other work shared
     # the 2 cores while they trained; the step budget is the same 1,200 as every ablation's)

@@ -37,7 +37,7 @@ def resolved(study, name: str, root: Path, seed: int = 0) -> dict:
 def test_every_variant_is_a_valid_train_config(study, tmp_path):
     load_builtins()
     names = [v.name for v in study.VARIANTS]
-    assert len(set(names)) == len(names) == 16
+    assert len(set(names)) == len(names) == 17
     for name in names:
         cfg = resolved(study, name, tmp_path)
         assert cfg["steps"] == study.BY_NAME[name].steps and cfg["train_data"]["split"] == "train"
@@ -90,6 +90,9 @@ def test_a_variant_starts_from_shipped_weights_and_trains_on_its_own_world(study
     assert long["transfer"] == {"init_from": str(tmp_path / "pointpillars_neg" / "best.safetensors"), "freeze": []}
     assert {**long["train_data"], "num_frames": 0} == {**neg["train_data"], "num_frames": 0}
     assert long["train_data"]["num_frames"] == 8000 and long["val_data"] == neg["val_data"]
+    mf = resolved(study, "mf_pointpillars_neg", tmp_path)
+    assert mf["transfer"] == {"init_from": str(tmp_path / "pointpillars_neg" / "best.safetensors"), "freeze": []}
+    assert {**mf["train_data"], "num_frames": 0} == {**neg["train_data"], "num_frames": 0}
 
 
 def test_timepillars_variants_follow_the_protocol(study, tmp_path):

@@ -109,7 +109,7 @@ TP_C3_OPTIM = {**PP_MORE_OPTIM, "lr": 0.0005}
 features the head was fitted to move slowly."""
 ABLATION_STEPS = 1200  # every ablation row, its own conv reference included
 NEG_STEPS = 2000
-LONG_STEPS = 12000
+LONG_STEPS = 6000
 NEG_WORLD = {"clutter": 1.5, "scenes": [{"type": k, "weight": w, "empty": 0.15} for k, w in
                                         (("street", 0.3), ("junction", 0.3), ("parking_lot", 0.15),
                                          ("open_area", 0.13), ("plaza", 0.12))]}
@@ -160,7 +160,8 @@ VARIANTS: tuple[Variant, ...] = (
             overrides={"optim": {**PP_MORE_OPTIM, "lr": 0.0005}, "eval": {"every": 1000, "frames": 60},
                        "schedule": {"type": "cosine", "warmup_steps": 100, "min_lr_ratio": 0.01},
                        "checkpoint": {"every": 200, "keep_last": 3}}),
-    # a long cosine from it on the same world, over twice the scenes: the negatives cosine moved val and test mAP
+    # a longer cosine from it on the same world, over twice the scenes (6,000 steps: at 0.5 s a step beside two
+    # other trainings, 12,000 would not end within a session): the negatives cosine moved val and test mAP
     # by +0.01 in 2,000 steps (7 minutes at 0.2 s a step on a quiet machine) and the boxes on empty scenes not at
     # all: at the display threshold its calibrated val boxes are 52% (Pedestrian) and 71% (Vehicle) true, so
     # the empty scenes' boxes are its ordinary false positives, and fewer of them takes a better detector

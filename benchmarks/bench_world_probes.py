@@ -124,13 +124,16 @@ def world_config(args: argparse.Namespace, frames: int) -> dict[str, Any]:
 
 
 def trained_world(names: Sequence[str]) -> dict[str, Any]:
-    """The world the weights were trained on (their index entry's train_data, less split, length and
-    region), the same for every named weights file, or SystemExit naming the one that differs."""
+    """The world of the weights (their index entry's val_data, the world their val and test splits come from;
+    train_data where the config has no val_data; less split, length and region), the same for every named
+    weights file, or SystemExit naming the one that differs. Weights may train on another mix of the same world
+    (the study's `world` variants: more clutter, more empty scenes) and are probed where they are tested."""
     from tp_plugin.pretrained_index import get_weights
 
     worlds = {}
     for name in names:
-        data = dict(get_weights(name).train_config.get("train_data") or {})
+        cfg = get_weights(name).train_config
+        data = dict(cfg.get("val_data") or cfg.get("train_data") or {})
         if data.get("type") != "synthetic":
             raise SystemExit(f"--trained-world: {name} was not trained on the synthetic world")
         worlds[name] = {k: v for k, v in data.items() if k not in ("split", "num_frames", "x_range", "y_range")}
@@ -304,8 +307,8 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
                              "named by the folder's name")
     parser.add_argument("--world", default="paper", help="synthetic dataset preset (default paper; v1: the v1 world)")
     parser.add_argument("--trained-world", action="store_true",
-                        help="instead of --world: the world the weights were trained on (their train_data, test "
-                             "split), e.g. its sensor mix")
+                        help="instead of --world: the weights' own world (their val_data, test split), e.g. its "
+                             "sensor mix")
     parser.add_argument("--seed", type=int, default=0, help="world seed (default 0)")
     parser.add_argument("--scenes", type=int, default=6, help="test keyframes of probes a-c (default 6)")
     parser.add_argument("--scans-per-frame", type=int, default=3, help="scans per clip, keyframe last (default 3)")
@@ -380,9 +383,10 @@ def write_docs(args: argparse.Namespace, argv: list[str] | None, text: str, dept
 
     cmd = "python benchmarks/bench_world_probes.py " + shlex.join(argv if argv is not None else sys.argv[1:])
     note = f" {args.note}" if args.note else ""
-    world = (f"the weights' training world (sensors {', '.join(c['preset'] for c in args.trained_world['sensors'])})"
-             if args.trained_world is not None and args.trained_world.get("sensors") else
-             "the weights' training world" if args.trained_world is not None else f"world preset `{args.world}`")
+    trained = args.trained_world
+    world = (f"the weights' world (their val_data: sensors {', '.join(c['preset'] for c in trained['sensors'])})"
+             if trained is not None and trained.get("sensors") else
+             "the weights' world (their val_data)" if trained is not None else f"world preset `{args.world}`")
     depth = "" if not depth_text else (
         f"\n\n(d) Stream depth, {args.depth_scenes} test keyframes, each reached after d past scans of one "
         f"continuous stream (the last d + 1 scans of `sequence(i, n)`), mAP at score floor {args.eval_floor:g}; "

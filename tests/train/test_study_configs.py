@@ -37,7 +37,7 @@ def resolved(study, name: str, root: Path, seed: int = 0) -> dict:
 def test_every_variant_is_a_valid_train_config(study, tmp_path):
     load_builtins()
     names = [v.name for v in study.VARIANTS]
-    assert len(set(names)) == len(names) == 17
+    assert len(set(names)) == len(names) == 18
     for name in names:
         cfg = resolved(study, name, tmp_path)
         assert cfg["steps"] == study.BY_NAME[name].steps and cfg["train_data"]["split"] == "train"
@@ -104,7 +104,8 @@ def test_timepillars_variants_follow_the_protocol(study, tmp_path):
         cfg = resolved(study, name, tmp_path, seed=1)
         # every TimePillars starts from the main PointPillars, the main one's second cosine from its first
         # and the third cosine from the second (the one that also trains the backbone's blocks)
-        start = {"timepillars_conv": "timepillars_c1", "timepillars_c3": "timepillars_conv"}.get(name, "pointpillars")
+        start = {"timepillars_conv": "timepillars_c1", "timepillars_c3": "timepillars_conv",
+                 "timepillars_pplong": "pointpillars_long"}.get(name, "pointpillars")
         if name == "timepillars_c3":  # the shipped file of timepillars_conv's weights (its run folder was lost)
             assert cfg["transfer"]["init_from"] == str(get_weights("timepillars-lite-120m-synth-v2").path)
             assert study.SHIPPED["timepillars-lite-120m-synth-v2"][0] == start

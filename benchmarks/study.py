@@ -451,6 +451,9 @@ def training_record(run_dir: Path) -> dict[str, Any]:
 # ship
 # ---------------------------------------------------------------------------------------------
 SHIPPED = {  # weights name -> (variant, model, summary)
+    "pointpillars-lite-120m-synth-v3": ("pointpillars_long", "pointpillars",
+                                        "PointPillars lite-120m, one scan, second synthetic world: the v2 weights "
+                                        "trained 8,000 more steps with more clutter and empty scenes"),
     "pointpillars-lite-120m-synth-v2": ("pointpillars", "pointpillars",
                                         "PointPillars lite-120m, one scan, second synthetic world (scene kinds, "
                                         "real sensor presets, augmentation)"),

@@ -31,7 +31,8 @@ from tp_plugin.registries import MODELS, load_builtins
 
 ENTRIES = (("pp-tiny-test-v1", "pointpillars", 0), ("pp-tiny-test-v2", "pointpillars", 1),
            ("tp-tiny-test-v1", "timepillars", 2))
-SHIPPED = {"pointpillars-lite-120m-synth-v2": ("pointpillars", "lite-120m"),
+SHIPPED = {"pointpillars-lite-120m-synth-v3": ("pointpillars", "lite-120m"),
+           "pointpillars-lite-120m-synth-v2": ("pointpillars", "lite-120m"),
            "pointpillars-lite-120m-synth-v1": ("pointpillars", "lite-120m"),
            "mf_pointpillars-lite-120m-synth-v2": ("mf_pointpillars", "lite-120m"),
            "mf_pointpillars-lite-120m-synth-v1": ("mf_pointpillars", "lite-120m"),
@@ -244,16 +245,21 @@ def test_the_v1_weights_name_the_world_they_were_trained_on():
                 {k: v1[k] for k in ("scenes", "sensors", "lidar", "road_users")}, (entry.name, key)
 
 
-def test_the_v2_weights_name_the_second_world_less_the_held_out_sensor():
-    """The v2 weights trained on the default (second) world with one sensor preset left out, the one the study
+def test_the_second_world_weights_name_it_less_the_held_out_sensor():
+    """The v2 and v3 weights trained on the default (second) world with one sensor preset left out, the one the study
     tests them on as the `heldout_sensor` split (benchmarks/study.py, docs/study.md)."""
     from tp_plugin.registries import DATASETS
 
     default = DATASETS.build(DATASETS.default_config("synthetic")).config
-    shipped_v2 = [e for e in list_weights() if e.name.endswith("-synth-v2")]
-    assert shipped_v2 and {e.name for e in shipped_v2} <= set(SHIPPED)
-    for entry in shipped_v2:
-        built = DATASETS.build(entry.train_config["train_data"]).config
+    second_world = [e for e in list_weights() if e.name.endswith(("-synth-v2", "-synth-v3"))]
+    assert second_world and {e.name for e in second_world} <= set(SHIPPED)
+    for entry in second_world:
+        # v3 trains on another mix of the same world (more clutter and empty scenes) and is validated and tested
+        # on the default one: its val_data names the world, as for v2, whose val and train worlds are the same
+        built = DATASETS.build(entry.train_config["val_data"]).config
+        trained = DATASETS.build(entry.train_config["train_data"]).config
+        assert [k["type"] for k in trained["scenes"]] == [k["type"] for k in built["scenes"]], entry.name
+        assert trained["sensors"] == built["sensors"] and trained["lidar"] == built["lidar"], entry.name
         assert {k: built[k] for k in ("scenes", "lidar", "road_users")} == \
             {k: default[k] for k in ("scenes", "lidar", "road_users")}, entry.name
         presets = {s["preset"] for s in built["sensors"]}

@@ -177,10 +177,10 @@ VARIANTS: tuple[Variant, ...] = (
             180, init="pointpillars_neg", world=NEG_WORLD, data={"sparse_boxes": "background"},
             overrides={"optim": PP_MORE_OPTIM, "eval": {"every": 3000, "frames": 60},
                        "checkpoint": {"every": 500, "keep_last": 3}}),
-    # TimePillars on the long PointPillars' frozen encoder and backbone: one cosine of 4,000 steps at the shipped
-    # config's peak rate with cold starts in the cycle (k in [0, 10]); the main TimePillars took two cosines
-    # (6,000 steps) on the older PointPillars
-    Variant("timepillars_pplong", "timepillars", "TimePillars on the long PointPillars", (), 4000, 240,
+    # TimePillars on the long PointPillars' frozen encoder and backbone: one cosine of 2,500 steps (what a session
+    # had left beside the MF run) at the shipped config's peak rate with cold starts in the cycle (k in [0, 10]);
+    # the main TimePillars took two cosines (6,000 steps) on the older PointPillars
+    Variant("timepillars_pplong", "timepillars", "TimePillars on the long PointPillars", (), 2500, 240,
             init="pointpillars_long", overrides={"cycle": TP_MAIN_CYCLE}),
     # ablations at one shorter budget, in the order they run: Table 2 (aux task), Table 1 (GRU placement),
     # the motion rows of Table 3b, then Table 2's no-warp starts (their time cap is 40 minutes: other work shared

@@ -300,7 +300,8 @@ def write_report(root: Path, variants: Sequence[Any], docs: Path | None, hz: boo
     lines += ["![mAP per distance bin](study_bins.png)", "", "![training curves](study_curves.png)", ""]
     missing = [n for n in labels if n not in res]
     if missing:
-        lines += [f"Not finished yet: {', '.join(missing)}.", ""]
+        lines += [f"No result on record (not run or not finished, or a run folder lost before the records were "
+                  f"kept: see Budget): {', '.join(missing)}.", ""]
     text = "\n".join(lines)
     if docs:
         replace_section(docs, SECTION, text)

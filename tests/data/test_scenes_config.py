@@ -25,20 +25,42 @@ REFERENCE = json.loads((Path(__file__).parent / "v1_world_reference.json").read_
 KINDS = ("corridor", "street", "junction", "parking_lot", "open_area", "plaza", "yard")
 
 
-def digest(*arrays: np.ndarray) -> str:
-    m = hashlib.sha256()
+SKETCH_TOLERANCE = 1e-12
+"""Relative to sum |x|: numpy's SIMD paths for sin, cos, exp and log differ in the last bits between CPUs (its
+AVX-512 ones against its AVX2 ones), about 1e-16 of a value and far below 1e-12 of a sum; one point of a
+100,000-point scan moved by 1 mm changes a sketch by about 1e-10 of it."""
+
+
+def fingerprint(*arrays: np.ndarray) -> list:
+    """Per array: integer and boolean arrays by their sha256 (first 32 hex digits), float arrays by their shape
+    and a sketch (sum |x|, sum x^2 and three sums against fixed random weights), compared to SKETCH_TOLERANCE."""
+    out: list = []
     for a in arrays:
         a = np.ascontiguousarray(a)
-        m.update(str(a.dtype).encode())
-        m.update(str(a.shape).encode())
-        m.update(a.tobytes())
-    return m.hexdigest()[:32]
+        if a.dtype.kind != "f":
+            m = hashlib.sha256(f"{a.dtype}{a.shape}".encode() + a.tobytes())
+            out.append(m.hexdigest()[:32])
+            continue
+        x = a.astype(np.float64).ravel()
+        weights = [np.random.default_rng(k).uniform(-1.0, 1.0, x.size) for k in range(3)]
+        out.append({"shape": list(a.shape), "sketch": [float(np.abs(x).sum()), float((x * x).sum()),
+                                                        *(float((w * x).sum()) for w in weights)]})
+    return out
 
 
-# -- the v1 world, bit for bit -----------------------------------------------------------------------
+def assert_same_world(got: list, want: list, what: object) -> None:
+    assert len(got) == len(want), what
+    for i, (g, w) in enumerate(zip(got, want, strict=True)):
+        if isinstance(w, str):
+            assert g == w, (what, i)
+            continue
+        assert g["shape"] == w["shape"], (what, i)
+        scale = w["sketch"][0] + 1.0
+        np.testing.assert_allclose(g["sketch"], w["sketch"], rtol=0.0, atol=SKETCH_TOLERANCE * scale,
+                                   err_msg=f"{what}, array {i}")
 
-@pytest.mark.parametrize("key", sorted(REFERENCE["scenes"]))
-def test_v1_corridor_scenes_are_unchanged(key):
+
+def scene_arrays(key: str) -> list[np.ndarray]:
     sid, history, density, clutter = key.split(":")
     scene = generate_scene(0, int(sid), float(history), float(density), float(clutter))
     parts = []
@@ -46,22 +68,53 @@ def test_v1_corridor_scenes_are_unchanged(key):
         p, b = scene.ego_primitives(t), scene.ego_boxes(t)
         parts += [scene.ego_pose(t), p.kind, p.center, p.half, p.yaw, p.reflectivity, p.instance,
                   b.center, b.size, b.yaw, b.label, b.track_id]
-    assert digest(*parts) == REFERENCE["scenes"][key]
+    return parts
 
 
-@pytest.mark.parametrize("name", sorted(REFERENCE["frames"]))
-def test_v1_preset_renders_the_v1_world(name):
+def frame_arrays(name: str) -> dict[str, list[np.ndarray]]:
     overrides = {"fast-train-p2": {"num_past": 2}, "fast-val-s1-p1": {"num_past": 1, "seed": 1, "split": "val"},
                  "paper-train-p1": {"num_past": 1}}[name]
     base = fast_config(**V1_WORLD) if name.startswith("fast") else DATASETS.preset_config("synthetic", "v1")
     ds = DATASETS.build({**base, **overrides})
-    for i, want in REFERENCE["frames"][name].items():
+    out = {}
+    for i in REFERENCE["frames"][name]:
         r = ds.render(int(i))
         f = r.frame
         arrays = [f.key.points, f.key.pose] + [a for p in f.past for a in (p.points, p.pose)]
-        arrays += [f.boxes.center, f.boxes.size, f.boxes.yaw, f.boxes.label, f.boxes.ignore, f.boxes.track_id,
-                   r.point_counts]
-        assert digest(*arrays) == want, (name, i)
+        out[i] = arrays + [f.boxes.center, f.boxes.size, f.boxes.yaw, f.boxes.label, f.boxes.ignore,
+                           f.boxes.track_id, r.point_counts]
+    return out
+
+
+# -- the v1 world, pinned ----------------------------------------------------------------------------
+
+@pytest.mark.parametrize("key", sorted(REFERENCE["scenes"]))
+def test_v1_corridor_scenes_are_unchanged(key):
+    assert_same_world(fingerprint(*scene_arrays(key)), REFERENCE["scenes"][key], key)
+
+
+@pytest.mark.parametrize("name", sorted(REFERENCE["frames"]))
+def test_v1_preset_renders_the_v1_world(name):
+    for i, arrays in frame_arrays(name).items():
+        assert_same_world(fingerprint(*arrays), REFERENCE["frames"][name][i], (name, i))
+
+
+def test_the_fingerprint_sees_a_millimetre():
+    """The pin is not loose: one point of a 100,000-point scan moved by 1 mm, or one box label changed, fails it."""
+    rng = np.random.default_rng(7)
+    points, labels = rng.uniform(-120.0, 120.0, (100_000, 4)), np.arange(12)
+    want = fingerprint(points, labels)
+    assert_same_world(fingerprint(points.copy(), labels.copy()), want, "same")
+    moved = points.copy()
+    moved[51_234, 1] += 1e-3
+    with pytest.raises(AssertionError):
+        assert_same_world(fingerprint(moved, labels), want, "moved")
+    relabelled = labels.copy()
+    relabelled[3] = 0
+    with pytest.raises(AssertionError):
+        assert_same_world(fingerprint(points, relabelled), want, "relabelled")
+    # a last-bit difference in every value, as between numpy's SIMD paths, passes
+    assert_same_world(fingerprint(np.nextafter(points, np.inf), labels), want, "ulp")
 
 
 # -- registry and configs ----------------------------------------------------------------------------

@@ -81,8 +81,8 @@ def frame_arrays(name: str) -> dict[str, list[np.ndarray]]:
         r = ds.render(int(i))
         f = r.frame
         arrays = [f.key.points, f.key.pose] + [a for p in f.past for a in (p.points, p.pose)]
-        out[i] = arrays + [f.boxes.center, f.boxes.size, f.boxes.yaw, f.boxes.label, f.boxes.ignore,
-                           f.boxes.track_id, r.point_counts]
+        out[i] = [*arrays, f.boxes.center, f.boxes.size, f.boxes.yaw, f.boxes.label, f.boxes.ignore,
+                  f.boxes.track_id, r.point_counts]
     return out
 
 

@@ -302,3 +302,21 @@ def test_variants_outside_the_paper_tables_get_a_table_of_their_own(study):
     rows = [line for line in lines if line.startswith("| ") and not line.startswith(("| Model", "| ---"))]
     assert rows == [f"| {study.BY_NAME['pointpillars_neg'].label} (`pointpillars_neg`) | 0.450 | 0.450 | 0.100 "
                     "| 0.450 | 0.450 | 0.450 | 0.300 | 0.200 | 10 / 1 |"]
+
+
+def test_every_study_record_in_git_holds_a_valid_config_and_a_test_result(study):
+    """The records that stand in for lost run folders are read by the report: each names a variant of the study,
+    its config is a valid training config and its test result has the metrics the tables read."""
+    import study_archive
+
+    root = Path(study.__file__).resolve().parents[1] / "runs" / "study-v2"
+    names = study_archive.archived_runs(root)
+    assert {"pointpillars", "mf_pointpillars", "timepillars_conv"} <= set(names)  # the shipped v2 weights' runs
+    for name in names:
+        record = study_archive.read_record(root, name)
+        assert name.split("-s")[0] in study.BY_NAME, name
+        cfg = train_config_dict(validate_train_config(record["config"]))
+        assert cfg["model"]["type"] == study.BY_NAME[name.split("-s")[0]].model, name
+        test = record["test"]
+        assert {"NDS", "mAP", "mAOE", "classes", "bins", "training", "splits"} <= set(test), name
+        assert set(test["splits"]) == {"test", "heldout_sensor", "v1_world"}, name

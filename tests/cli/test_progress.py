@@ -20,9 +20,11 @@ class _Terminal(io.StringIO):
 
 
 def _terminal(monkeypatch: pytest.MonkeyPatch) -> _Terminal:
-    """Make stderr a terminal and progress show at once. Called in the test body: pytest's capture puts its
-    own stderr back when the test starts."""
+    """Make stderr a terminal and progress show at once, every update drawn (on a fast machine two frames end
+    within one default redraw interval, and the last count was never drawn). Called in the test body: pytest's
+    capture puts its own stderr back when the test starts."""
     monkeypatch.setattr("tp_plugin.cli.progress.DELAY_S", 0.0)
+    monkeypatch.setattr("tp_plugin.cli.progress.REDRAW_S", 0.0)
     monkeypatch.setattr("tp_plugin.cli.progress.TICK_S", 0.05)
     stream = _Terminal()
     monkeypatch.setattr(sys, "stderr", stream)

@@ -17,6 +17,8 @@ DELAY_S = 2.0
 """Seconds of work before a progress line appears."""
 TICK_S = 0.5
 """Seconds between redraws of an elapsed-time line."""
+REDRAW_S = 0.1
+"""Least seconds between redraws of a bar (tqdm's mininterval): updates in between are counted, not drawn."""
 
 
 def wanted(quiet: bool = False) -> bool:
@@ -33,7 +35,7 @@ def _bar(desc: str, enabled: bool, **kwargs: Any) -> Any:
     from tqdm import tqdm
 
     return tqdm(desc=desc, disable=not enabled, file=sys.stderr, dynamic_ncols=True, leave=False,
-                delay=DELAY_S, **kwargs)
+                delay=DELAY_S, mininterval=REDRAW_S, **kwargs)
 
 
 @contextmanager

@@ -236,12 +236,14 @@ def lineage(name: str) -> list[str]:
 
 
 def start_weights(v: Variant, seed: int, root: Path) -> Path | None:
-    """The weights file a variant starts from: its `init` run's best weights (same seed) or its `init_weights`."""
+    """The weights file a variant starts from: its `init_weights`, else the best weights (same seed) of the
+    variant before it in its lineage (its `init`; TimePillars: the main PointPillars), else None."""
     if v.init_weights is not None:
         from tp_plugin.pretrained_index import get_weights
 
         return get_weights(v.init_weights).path
-    return None if v.init is None else root / BY_NAME[v.init].run_name(seed) / "best.safetensors"
+    starts = lineage(v.name)[:-1]
+    return root / BY_NAME[starts[-1]].run_name(seed) / "best.safetensors" if starts else None
 
 
 def train_config(v: Variant, seed: int, root: Path) -> dict[str, Any]:
@@ -257,12 +259,10 @@ def train_config(v: Variant, seed: int, root: Path) -> dict[str, Any]:
     if v.world:
         cfg["train_data"] = {**cfg["train_data"], **v.world}
     start = start_weights(v, seed, root)
-    if start is not None:
-        cfg["transfer"] = {"init_from": str(start), "freeze": []}
+    if start is not None:  # TimePillars keeps the modules of its start frozen, the others train them all
+        cfg["transfer"] = {"init_from": str(start), "freeze": list(v.freeze) if v.model == "timepillars" else []}
     if v.model == "timepillars":
         cfg["model"] = timepillars_model(v)
-        pp = start if v.init_weights else root / BY_NAME[lineage(v.name)[-2]].run_name(seed) / "best.safetensors"
-        cfg["transfer"] = {"init_from": str(pp), "freeze": list(v.freeze)}
         # the shipped cycle (k in [1, 10] past scans warm the memory, then the annotated keyframe); the val
         # and test keyframes are streamed over SCANS - 1 past scans, as the paper's Table 3 compares
         cfg["eval"] = {**cfg.get("eval", {}), "past_scans": SCANS - 1}

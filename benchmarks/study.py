@@ -79,6 +79,7 @@ class Variant:
     freeze: tuple[str, ...] = FREEZE  # TimePillars: the modules kept as its start left them
     data: dict[str, Any] = field(default_factory=dict)  # merged into the config's "data" section
     world: dict[str, Any] = field(default_factory=dict)  # merged into "train_data" only: val and test keep the world
+    head_skip: bool = False  # TimePillars: the head reads the backbone's output beside the hidden state
 
     def run_name(self, seed: int) -> str:
         return self.name if seed == 0 else f"{self.name}-s{seed}"
@@ -108,6 +109,8 @@ TP_C3_OPTIM = {**PP_MORE_OPTIM, "lr": 0.0005}
 """The third cosine trains the backbone's blocks too: half the second's peak rate, so that the PointPillars
 features the head was fitted to move slowly."""
 ABLATION_STEPS = 1200  # every ablation row, its own conv reference included
+SKIP_STEPS = 5000
+"""TimePillars with head_skip: one cosine that one session fits alone on this machine (about 0.45 s a step)."""
 NEG_STEPS = 2000
 LONG_STEPS = 6000
 NEG_WORLD = {"clutter": 1.5, "scenes": [{"type": k, "weight": w, "empty": 0.15} for k, w in
@@ -182,6 +185,23 @@ VARIANTS: tuple[Variant, ...] = (
     # the main TimePillars took two cosines (6,000 steps) on the older PointPillars
     Variant("timepillars_pplong", "timepillars", "TimePillars on the long PointPillars", (), 2500, 240,
             init="pointpillars_long", overrides={"cycle": TP_MAIN_CYCLE}),
+    # the head reads the backbone's 96 channels beside the 16-channel hidden state (head_skip): every TimePillars
+    # before squeezed the backbone's output through a 1x1 conv to 16 channels and fitted a fresh head on them,
+    # and ended below the PointPillars it froze the features of (0.290-0.316 against 0.324-0.366). Its head
+    # starts as PointPillars v3's, widened with zeros for the memory's channels, so the first step computes
+    # exactly what PointPillars v3 computes and the memory can only add to it
+    Variant("timepillars_skip", "timepillars", "TimePillars, head on backbone + memory (from PointPillars v3)", (),
+            SKIP_STEPS, 240, init_weights="pointpillars-lite-120m-synth-v3", head_skip=True,
+            overrides={"optim": PP_MORE_OPTIM, "cycle": TP_MAIN_CYCLE, "eval": {"every": 1000, "frames": 60,
+                                                                                  "past_scans": SCANS - 1}}),
+    # the same with the whole backbone frozen (its upsampling too) at half the peak rate: the first one's val mAP
+    # fell from PointPillars v3's 0.358 at its step 0 (the same maps) to 0.311 at step 1,000, with the head and the
+    # upsampling the PointPillars features come from trained at 0.001 on the 1,000 scenes of TimePillars' cache
+    Variant("timepillars_skip_frozen", "timepillars", "TimePillars, head on backbone + memory, backbone frozen", (),
+            SKIP_STEPS, 240, init_weights="pointpillars-lite-120m-synth-v3", head_skip=True,
+            freeze=("encoder", "dense.backbone"),
+            overrides={"optim": TP_C3_OPTIM, "cycle": TP_MAIN_CYCLE, "eval": {"every": 1000, "frames": 60,
+                                                                                "past_scans": SCANS - 1}}),
     # ablations at one shorter budget, in the order they run: Table 2 (aux task), Table 1 (GRU placement),
     # the motion rows of Table 3b, then Table 2's no-warp starts (their time cap is 40 minutes: other work shared
     # the 2 cores while they trained; the step budget is the same 1,200 as every ablation's)
@@ -217,6 +237,12 @@ def timepillars_model(v: Variant) -> dict[str, Any]:
     load_builtins()
     if (v.motion, v.placement) == ("conv", "after_backbone"):
         cfg = MODELS.preset_config("timepillars", "lite-120m")
+        if v.head_skip:
+            cfg["head_skip"] = True
+            cfg["head"] = {**cfg["head"], "in_channels": (sum(cfg["backbone"]["num_upsample_filters"])
+                                                          + cfg["memory"]["hidden_channels"])}
+    elif v.head_skip:
+        raise ValueError(f"{v.name}: head_skip is only studied with the conv motion after the backbone")
     else:
         cfg = variant_config("lite-120m", v.motion, v.placement)
     if v.motion == "conv":
@@ -261,6 +287,8 @@ def train_config(v: Variant, seed: int, root: Path) -> dict[str, Any]:
     start = start_weights(v, seed, root)
     if start is not None:  # TimePillars keeps the modules of its start frozen, the others train them all
         cfg["transfer"] = {"init_from": str(start), "freeze": list(v.freeze) if v.model == "timepillars" else []}
+        if v.head_skip:  # the PointPillars head fills the backbone's input channels, the memory's start at zero
+            cfg["transfer"]["widen"] = ["dense.head"]
     if v.model == "timepillars":
         cfg["model"] = timepillars_model(v)
         # the shipped cycle (k in [1, 10] past scans warm the memory, then the annotated keyframe); the val

@@ -37,7 +37,7 @@ def resolved(study, name: str, root: Path, seed: int = 0) -> dict:
 def test_every_variant_is_a_valid_train_config(study, tmp_path):
     load_builtins()
     names = [v.name for v in study.VARIANTS]
-    assert len(set(names)) == len(names) == 18
+    assert len(set(names)) == len(names) == 20
     for name in names:
         cfg = resolved(study, name, tmp_path)
         assert cfg["steps"] == study.BY_NAME[name].steps and cfg["train_data"]["split"] == "train"
@@ -65,7 +65,8 @@ def test_pointpillars_is_the_shipped_config(study, tmp_path):
     assert study.lineage("mf_pointpillars") == ["pointpillars_base", "pointpillars_c2", "pointpillars",
                                                 "mf_pointpillars"]
     mf = resolved(study, "mf_pointpillars", tmp_path, seed=1)
-    assert mf["transfer"] == {"init_from": str(tmp_path / "pointpillars-s1" / "best.safetensors"), "freeze": []}
+    assert mf["transfer"] == {"init_from": str(tmp_path / "pointpillars-s1" / "best.safetensors"), "freeze": [],
+                              "widen": []}
     assert mf["data"]["sparse_boxes"] == "background" and mf["optim"]["lr"] == 0.001
 
 
@@ -75,7 +76,8 @@ def test_a_variant_starts_from_shipped_weights_and_trains_on_its_own_world(study
     load_builtins()
     neg = resolved(study, "pointpillars_neg", tmp_path)
     shipped = get_weights("pointpillars-lite-120m-synth-v2")
-    assert neg["transfer"] == {"init_from": str(shipped.path), "freeze": []}  # the file, not a lost run folder
+    # the file, not a lost run folder
+    assert neg["transfer"] == {"init_from": str(shipped.path), "freeze": [], "widen": []}
     # its lineage goes through the variant those weights were shipped from
     assert study.lineage("pointpillars_neg") == [*study.lineage("pointpillars"), "pointpillars_neg"]
     train, val = DATASETS.build(neg["train_data"]).settings, DATASETS.build(neg["val_data"]).settings
@@ -87,11 +89,13 @@ def test_a_variant_starts_from_shipped_weights_and_trains_on_its_own_world(study
     assert study.split_configs(neg["val_data"], neg["train_data"]) == study.split_configs(main["val_data"])
     # the long cosine continues it on the same world over more scenes
     long = resolved(study, "pointpillars_long", tmp_path)
-    assert long["transfer"] == {"init_from": str(tmp_path / "pointpillars_neg" / "best.safetensors"), "freeze": []}
+    assert long["transfer"] == {"init_from": str(tmp_path / "pointpillars_neg" / "best.safetensors"), "freeze": [],
+                              "widen": []}
     assert {**long["train_data"], "num_frames": 0} == {**neg["train_data"], "num_frames": 0}
     assert long["train_data"]["num_frames"] == 8000 and long["val_data"] == neg["val_data"]
     mf = resolved(study, "mf_pointpillars_neg", tmp_path)
-    assert mf["transfer"] == {"init_from": str(tmp_path / "pointpillars_neg" / "best.safetensors"), "freeze": []}
+    assert mf["transfer"] == {"init_from": str(tmp_path / "pointpillars_neg" / "best.safetensors"), "freeze": [],
+                              "widen": []}
     assert {**mf["train_data"], "num_frames": 0} == {**neg["train_data"], "num_frames": 0}
 
 
@@ -109,9 +113,15 @@ def test_timepillars_variants_follow_the_protocol(study, tmp_path):
         if name == "timepillars_c3":  # the shipped file of timepillars_conv's weights (its run folder was lost)
             assert cfg["transfer"]["init_from"] == str(get_weights("timepillars-lite-120m-synth-v2").path)
             assert study.SHIPPED["timepillars-lite-120m-synth-v2"][0] == start
+        elif name.startswith("timepillars_skip"):  # the shipped PointPillars v3, its head widened for the memory
+            assert cfg["transfer"]["init_from"] == str(get_weights("pointpillars-lite-120m-synth-v3").path)
+            assert cfg["transfer"]["widen"] == ["dense.head"] and cfg["model"]["head_skip"] is True
+            assert cfg["model"]["head"]["in_channels"] == 96 + cfg["model"]["memory"]["hidden_channels"]
         else:
+            assert cfg["transfer"]["widen"] == [] and not cfg["model"].get("head_skip")
             assert cfg["transfer"]["init_from"] == str(tmp_path / f"{start}-s1" / "best.safetensors")
-        frozen = ["encoder"] if name == "timepillars_c3" else ["encoder", "dense.backbone.blocks"]
+        frozen = {"timepillars_c3": ["encoder"], "timepillars_skip_frozen": ["encoder", "dense.backbone"]}.get(
+            name, ["encoder", "dense.backbone.blocks"])
         assert cfg["transfer"]["freeze"] == frozen, name
         # trained for streams that do not end (the shipped cycle, k in [0, 10]; the first cosine as it was
         # trained, without cold starts), tested over the paper's 3 scans

@@ -50,13 +50,15 @@ class WeightsFile(NamedTuple):
 @dataclass
 class TransferReport:
     """What transfer_weights did: names loaded, model names the file lacks, file names the model lacks,
-    names whose shapes differ (name, file shape, model shape), and file names left out by `skip`."""
+    names whose shapes differ (name, file shape, model shape), file names left out by `skip`, and the
+    transferred names loaded into a wider input (`widen`: the file's tensor in the leading input channels)."""
 
     transferred: list[str] = field(default_factory=list)
     missing: list[str] = field(default_factory=list)
     unexpected: list[str] = field(default_factory=list)
     shape_mismatch: list[tuple[str, tuple[int, ...], tuple[int, ...]]] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
+    widened: list[str] = field(default_factory=list)
 
     def summary(self) -> str:
         """One line: the count of each group and a few of its names."""
@@ -68,12 +70,14 @@ class TransferReport:
         parts.append(f"shape mismatch {len(shapes)}" + (f" ({few(shapes, sep='; ')}; file vs model)" if shapes else ""))
         if self.skipped:
             parts.append(f"skipped {len(self.skipped)} ({few(self.skipped)})")
+        if self.widened:
+            parts.append(f"widened {len(self.widened)} ({few(self.widened)})")
         return "; ".join(parts)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able data (shapes as lists)."""
         return {"transferred": list(self.transferred), "missing": list(self.missing),
-                "unexpected": list(self.unexpected), "skipped": list(self.skipped),
+                "unexpected": list(self.unexpected), "skipped": list(self.skipped), "widened": list(self.widened),
                 "shape_mismatch": [{"name": n, "file_shape": list(f), "model_shape": list(m)}
                                    for n, f, m in self.shape_mismatch]}
 
@@ -181,11 +185,14 @@ def load_weights(model: nn.Module, path: PathLike, *, expected_config: Mapping[s
 
 
 def transfer_weights(model: nn.Module, path_or_state: PathLike | Mapping[str, torch.Tensor] | WeightsFile, *,
-                     skip: Sequence[str] = ()) -> TransferReport:
+                     skip: Sequence[str] = (), widen: Sequence[str] = ()) -> TransferReport:
     """Load every tensor whose name and shape match the model's and leave the rest (e.g. init_from).
 
     `skip` holds names, name prefixes (``head`` skips ``head.*``) or glob patterns of file tensors not
-    to load. NaN/inf anywhere in the source is refused like in load_weights.
+    to load. `widen` (the same forms) names tensors whose input width grew (dim 1 larger in the model, every
+    other dim equal, e.g. a head that reads more channels): the file's tensor loads into the leading input
+    channels and the new ones start at zero, so the module computes what it computed on the old inputs.
+    NaN/inf anywhere in the source is refused like in load_weights.
     """
     target = unwrap(model)
     if isinstance(path_or_state, WeightsFile):
@@ -197,18 +204,37 @@ def transfer_weights(model: nn.Module, path_or_state: PathLike | Mapping[str, to
     check_finite(source, where)
     own = target.state_dict()
     report = TransferReport(missing=[k for k in own if k not in source])
+    load: dict[str, torch.Tensor] = {}
     for name in [k for k in own if k in source] + [k for k in source if k not in own]:  # model order first
         tensor = source[name]
-        if any(name == s or name.startswith(s.rstrip(".") + ".") or fnmatchcase(name, s) for s in skip):
+        if _matches(name, skip):
             report.skipped.append(name)
         elif name not in own:
             report.unexpected.append(name)
-        elif tensor.shape != own[name].shape:
-            report.shape_mismatch.append((name, tuple(tensor.shape), tuple(own[name].shape)))
-        else:
+        elif tensor.shape == own[name].shape:
             report.transferred.append(name)
-    target.load_state_dict({k: source[k] for k in report.transferred}, strict=False)
+            load[name] = tensor
+        elif _matches(name, widen) and _widens(tuple(tensor.shape), tuple(own[name].shape)):
+            wide = torch.zeros_like(own[name])
+            wide[:, : tensor.shape[1]] = tensor.to(wide.dtype)
+            report.transferred.append(name)
+            report.widened.append(name)
+            load[name] = wide
+        else:
+            report.shape_mismatch.append((name, tuple(tensor.shape), tuple(own[name].shape)))
+    target.load_state_dict(load, strict=False)
     return report
+
+
+def _matches(name: str, patterns: Sequence[str]) -> bool:
+    """Whether `name` is one of `patterns`, lies under one (a module prefix) or matches one as a glob."""
+    return any(name == s or name.startswith(s.rstrip(".") + ".") or fnmatchcase(name, s) for s in patterns)
+
+
+def _widens(file_shape: tuple[int, ...], model_shape: tuple[int, ...]) -> bool:
+    """A weight whose input width (dim 1) grew and whose other dims are equal."""
+    return (len(file_shape) == len(model_shape) >= 2 and file_shape[1] < model_shape[1]
+            and file_shape[:1] + file_shape[2:] == model_shape[:1] + model_shape[2:])
 
 
 def check_finite(state: Mapping[str, torch.Tensor], where: str) -> None:

@@ -66,6 +66,9 @@ class TransferConfig(ConfigModel):
 
     init_from: str | None = Field(None, description="a .safetensors file; tensors whose names and shapes match load")
     freeze: tuple[str, ...] = Field((), description="module paths to freeze, e.g. encoder, dense.backbone.blocks.0")
+    widen: tuple[str, ...] = Field((), description="tensors (names, module prefixes or globs) whose input width "
+                                   "grew, e.g. dense.head for a TimePillars head_skip from a PointPillars: the "
+                                   "file's weights fill the leading input channels, the new ones start at zero")
 
 
 class EvalConfig(ConfigModel):

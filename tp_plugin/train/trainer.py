@@ -212,7 +212,7 @@ class _Run:
     # -- setup ------------------------------------------------------------------------------------
     def _init_from(self, path: str) -> None:
         try:
-            report = transfer_weights(self.model, path)
+            report = transfer_weights(self.model, path, widen=self.cfg.transfer.widen)
         except CheckpointError as exc:
             raise TrainError(f"transfer.init_from: {exc}") from None
         self.transfer_report = report.to_dict()

@@ -63,6 +63,13 @@ class DenseOutput(NamedTuple):
     hidden: torch.Tensor
 
 
+class PreMemory(NamedTuple):
+    """What the dense graph computes before the memory: its input x(t) and, with head_skip, the backbone output."""
+
+    x: torch.Tensor
+    skip: torch.Tensor | None
+
+
 class PointWindow(NamedTuple):
     """The `preprocessing` state: the past clouds (oldest first), expressed in the latest frame."""
 
@@ -82,7 +89,7 @@ class TimePillarsDense(nn.Module):
     """(bev, h_prev, ego_map) -> DenseOutput(head, hidden): features, compensate + GRU, decode."""
 
     def __init__(self, backbone: PointPillarsBackbone, head: AnchorFreeHead, memory: ConvGRU, motion: nn.Module,
-                 placement: Placement = "after_backbone", bev_channels: int = 64) -> None:
+                 placement: Placement = "after_backbone", bev_channels: int = 64, head_skip: bool = False) -> None:
         super().__init__()
         if placement not in ("after_backbone", "before_backbone"):
             raise ValueError(f"placement must be 'after_backbone' or 'before_backbone', got {placement!r}")
@@ -90,20 +97,30 @@ class TimePillarsDense(nn.Module):
             raise ValueError(f"motion.channels ({motion.channels}) must equal the memory's hidden channels "
                              f"({memory.hidden_channels})")
         after = placement == "after_backbone"
+        if head_skip and not after:
+            raise ValueError("head_skip needs the memory after the backbone (the head reads the backbone's output "
+                             "beside the hidden state)")
         source = backbone.out_channels if after else bev_channels
         decoded = memory.hidden_channels if after else backbone.out_channels
+        if head_skip:
+            decoded += backbone.out_channels
         if not after and backbone.in_channels != memory.hidden_channels:
             raise ValueError(f"before_backbone: backbone.in_channels ({backbone.in_channels}) must equal the "
                              f"memory's hidden channels ({memory.hidden_channels})")
         if head.in_channels != decoded:
             raise ValueError(f"head.in_channels ({head.in_channels}) must be {decoded} for {placement}")
         self.placement = placement
+        self.head_skip = head_skip
         self.backbone, self.head, self.memory, self.motion = backbone, head, memory, motion
         self.project = projection(source, memory.input_channels)
 
-    def features(self, bev: torch.Tensor) -> torch.Tensor:
-        """The memory's input x(t): the projected backbone output, or the projected pseudo-image."""
-        return self.project(self.backbone(bev) if self.placement == "after_backbone" else bev)
+    def features(self, bev: torch.Tensor) -> PreMemory:
+        """The memory's input x(t) (the projected backbone output, or the projected pseudo-image) and, with
+        head_skip, the backbone output the head reads beside the hidden state."""
+        if self.placement != "after_backbone":
+            return PreMemory(self.project(bev), None)
+        out = self.backbone(bev)
+        return PreMemory(self.project(out), out if self.head_skip else None)
 
     def recur(self, x: torch.Tensor, h_prev: torch.Tensor | None, ego_map: torch.Tensor) -> tuple[torch.Tensor,
                                                                                                   torch.Tensor]:
@@ -113,12 +130,28 @@ class TimePillarsDense(nn.Module):
         compensated = self.motion(h_prev, ego_map)
         return self.memory(x, compensated), compensated
 
-    def decode(self, hidden: torch.Tensor) -> HeadOutput:
-        return self.head(hidden if self.placement == "after_backbone" else self.backbone(hidden))
+    def decode(self, hidden: torch.Tensor, skip: torch.Tensor | None = None) -> HeadOutput:
+        """Head maps from the hidden state (and, with head_skip, the backbone output `skip`: channels first)."""
+        if self.placement != "after_backbone":
+            return self.head(self.backbone(hidden))
+        if self.head_skip:
+            if skip is None:
+                raise ValueError("head_skip: decode needs the backbone output beside the hidden state")
+            return self.head(torch.cat([skip, hidden], dim=1))
+        return self.head(hidden)
 
     def forward(self, bev: torch.Tensor, h_prev: torch.Tensor | None, ego_map: torch.Tensor) -> DenseOutput:
-        hidden, _ = self.recur(self.features(bev), h_prev, ego_map)
-        return DenseOutput(self.decode(hidden), hidden)
+        pre = self.features(bev)
+        hidden, _ = self.recur(pre.x, h_prev, ego_map)
+        return DenseOutput(self.decode(hidden, pre.skip), hidden)
+
+
+class Recurrence(NamedTuple):
+    """`_recur_all`'s result: hidden maps after every scan, (index, compensated state), backbone outputs."""
+
+    hiddens: list[torch.Tensor]
+    compensated: list[tuple[int, torch.Tensor]]
+    skips: list[torch.Tensor]
 
 
 class TimePillars(PillarGeometry, nn.Module):
@@ -197,10 +230,10 @@ class TimePillars(PillarGeometry, nn.Module):
         window_p = [*past_p, points][-self.num_scans :]
         window_m = [*past_m, mask][-self.num_scans :]
         b = points.shape[0]
-        hidden = self._recur_all(window_p, window_m, [None] * len(window_p), None, b)[0][-1]
+        run = self._recur_all(window_p, window_m, [None] * len(window_p), None, b)
         keep = self.num_scans - 1
         new_state = PointWindow(tuple(window_p[-keep:]) if keep else (), tuple(window_m[-keep:]) if keep else ())
-        return self.dense.decode(hidden), new_state
+        return self.dense.decode(run.hiddens[-1], run.skips[-1] if run.skips else None), new_state
 
     # -- whole sequences -----------------------------------------------------------------------------
     def forward(self, points_seq: Sequence[torch.Tensor] | torch.Tensor,
@@ -260,11 +293,12 @@ class TimePillars(PillarGeometry, nn.Module):
         if warm:
             with torch.no_grad():  # one scan at a time: the warm-up's peak memory is one pass, whatever k
                 for t in range(warm):
-                    state = self._recur_all(points[t:t + 1], masks[t:t + 1], steps[t:t + 1], state, b)[0][-1]
+                    state = self._recur_all(points[t:t + 1], masks[t:t + 1], steps[t:t + 1], state, b,
+                                            with_skip=False).hiddens[-1]
         aux_head = self.aux_head if with_aux and torch.is_grad_enabled() else None  # inference: no aux work
-        hiddens, compensated = self._recur_all(points[warm:], masks[warm:], steps[warm:], state, b,
-                                               aux_head is not None)
-        decoded = self.dense.decode(torch.cat(hiddens))
+        hiddens, compensated, skips = self._recur_all(points[warm:], masks[warm:], steps[warm:], state, b,
+                                                      aux_head is not None)
+        decoded = self.dense.decode(torch.cat(hiddens), torch.cat(skips) if skips else None)
         heads = tuple(HeadOutput(c, x) for c, x in zip(decoded.cls_logits.split(b), decoded.box.split(b),
                                                        strict=True))
         logits, targets = [], []
@@ -296,16 +330,18 @@ class TimePillars(PillarGeometry, nn.Module):
         return TrainOutput(tuple(heads), (), (), None)
 
     def _recur_all(self, points: list[torch.Tensor], masks: list[torch.Tensor], steps: list[torch.Tensor | None],
-                   state: torch.Tensor | None, b: int, with_compensated: bool = False
-                   ) -> tuple[list[torch.Tensor], list[tuple[int, torch.Tensor]]]:
+                   state: torch.Tensor | None, b: int, with_compensated: bool = False, with_skip: bool = True
+                   ) -> Recurrence:
         """Encoder and pre-memory features batched over the scans, then the recurrence from `state`.
 
-        Returns the hidden map after every scan and, if asked, (index, compensated previous state) for
-        every scan that had a previous state.
+        Returns the hidden map after every scan, if asked (index, compensated previous state) for every
+        scan that had a previous state, and with head_skip the backbone output of every scan (for decode).
         """
         dense = self.dense
         bev = self.encoder(torch.cat(points), torch.cat(masks))
-        xs = dense.features(bev).split(b)
+        pre = dense.features(bev)
+        xs = pre.x.split(b)
+        skips = list(pre.skip.split(b)) if pre.skip is not None and with_skip else []
         hidden, hiddens, compensated = state, [], []
         for t in range(len(points)):
             ego = self.make_ego_map(None if hidden is None else steps[t], b).to(bev.device)
@@ -314,7 +350,7 @@ class TimePillars(PillarGeometry, nn.Module):
             hiddens.append(hidden)
             if with_compensated and had_state:
                 compensated.append((t, comp))
-        return hiddens, compensated
+        return Recurrence(hiddens, compensated, skips)
 
     def _transforms(self, transforms: torch.Tensor | Sequence[torch.Tensor] | None, steps: int,
                     batch: int) -> list[torch.Tensor | None]:
@@ -388,7 +424,8 @@ def build_timepillars(cfg: TimePillarsConfig) -> TimePillars:
     head = HEADS.build(cfg.head)
     memory = MEMORY.build(cfg.memory)
     motion = MOTION.build(cfg.motion)
-    dense = TimePillarsDense(backbone, head, memory, motion, cfg.memory_placement, encoder.out_channels)
+    dense = TimePillarsDense(backbone, head, memory, motion, cfg.memory_placement, encoder.out_channels,
+                             head_skip=cfg.head_skip)
     aux = None
     if isinstance(motion, ConvMotion) and isinstance(cfg.motion, ConvMotionConfig) and cfg.motion.aux_head:
         aux = AuxOccupancyHead(memory.hidden_channels, cfg.motion.aux_channels)

@@ -40,6 +40,9 @@ class TimePillarsConfig(PillarDetectorConfig):
 
     num_scans: int = Field(3, ge=1, le=20, description="scans per training/eval sample; the preprocessing window")
     memory_placement: Literal["after_backbone", "before_backbone"] = "after_backbone"
+    head_skip: bool = Field(False, description="after_backbone only: the head reads the backbone's output beside "
+                            "the hidden state (concatenated, backbone channels first), so head.in_channels = the "
+                            "backbone's output channels + memory.hidden_channels")
     memory: Component[ConvGRUConfig, MEMORY] = Field(default={"type": "convgru"}, validate_default=True)
     motion: Component[MotionConfig, MOTION] = Field(default={"type": "conv"}, validate_default=True)
     head: Component[AnchorFreeHeadConfig, HEADS] = Field(default={"type": "anchor_free_head", "in_channels": 64},
@@ -53,9 +56,18 @@ class TimePillarsConfig(PillarDetectorConfig):
         if self.motion.channels != hidden:
             raise ValueError(f"motion.channels ({self.motion.channels}) must equal memory.hidden_channels ({hidden})")
         if self.memory_placement == "after_backbone":
-            if self.head.in_channels != hidden:
+            if self.head_skip:
+                want = self.backbone.out_channels + hidden
+                if self.head.in_channels != want:
+                    raise ValueError(f"head.in_channels ({self.head.in_channels}) must be the backbone's output "
+                                     f"channels + memory.hidden_channels ({self.backbone.out_channels} + {hidden} = "
+                                     f"{want}) with head_skip")
+            elif self.head.in_channels != hidden:
                 raise ValueError(f"head.in_channels ({self.head.in_channels}) must equal memory.hidden_channels "
                                  f"({hidden}) with the memory after the backbone")
+        elif self.head_skip:
+            raise ValueError("head_skip needs memory_placement 'after_backbone' (the head reads the backbone's "
+                             "output beside the hidden state)")
         else:
             if self.backbone.in_channels != hidden:
                 raise ValueError(f"before_backbone: memory.hidden_channels ({hidden}) must equal "
@@ -126,8 +138,10 @@ PRESETS = {
 }
 
 
-def variant_config(preset: str, motion: str = "conv", placement: str = "after_backbone") -> dict:
-    """A full timepillars config for a preset with another motion variant and/or memory placement."""
+def variant_config(preset: str, motion: str = "conv", placement: str = "after_backbone",
+                   head_skip: bool = False) -> dict:
+    """A full timepillars config for a preset with another motion variant and/or memory placement, and/or the
+    head reading the backbone's output beside the hidden state (`head_skip`, after the backbone only)."""
     if placement not in ("after_backbone", "before_backbone"):
         raise ValueError(f"placement must be 'after_backbone' or 'before_backbone', got {placement!r}")
     cfg = MODELS.preset_config("timepillars", preset)
@@ -141,6 +155,9 @@ def variant_config(preset: str, motion: str = "conv", placement: str = "after_ba
                      "input_channels": hidden if placement == "after_backbone" else c}
     if placement == "before_backbone":
         cfg["head"] = {**cfg["head"], "in_channels": sum(cfg["backbone"]["num_upsample_filters"])}
+    if head_skip:
+        cfg["head_skip"] = True
+        cfg["head"] = {**cfg["head"], "in_channels": sum(cfg["backbone"]["num_upsample_filters"]) + hidden}
     if motion == "conv":
         shift = required_shift_cells(mem)
         cfg["motion"] = {"type": "conv", "channels": hidden, "max_shift_cells": shift, "init_cell_size": mem.cell_size,

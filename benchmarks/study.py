@@ -197,6 +197,15 @@ VARIANTS: tuple[Variant, ...] = (
     # the same with the whole backbone frozen (its upsampling too) at half the peak rate: the first one's val mAP
     # fell from PointPillars v3's 0.358 at its step 0 (the same maps) to 0.311 at step 1,000, with the head and the
     # upsampling the PointPillars features come from trained at 0.001 on the 1,000 scenes of TimePillars' cache
+    # head_skip with the memory trained to write (cycle.grad_steps 3: the keyframe's loss reaches the GRU through
+    # the two scans before it): with grad_steps 1 the warm-up runs under no_grad and the GRU only learns the update
+    # that is best for the one scan it is trained on, and with head_skip the current scan needs no memory at all,
+    # so nothing asks the memory to keep what a later scan would use (timepillars_skip: val mAP 0.352 at step 3,000
+    # against PointPillars v3's 0.358)
+    Variant("timepillars_skip_bptt", "timepillars", "TimePillars, head on backbone + memory, 3 scans backpropagated",
+            (), 4000, 240, init_weights="pointpillars-lite-120m-synth-v3", head_skip=True,
+            overrides={"optim": PP_MORE_OPTIM, "cycle": {**TP_MAIN_CYCLE, "grad_steps": 3},
+                       "eval": {"every": 1000, "frames": 60, "past_scans": SCANS - 1}}),
     Variant("timepillars_skip_frozen", "timepillars", "TimePillars, head on backbone + memory, backbone frozen", (),
             SKIP_STEPS, 240, init_weights="pointpillars-lite-120m-synth-v3", head_skip=True,
             freeze=("encoder", "dense.backbone"),

@@ -37,7 +37,7 @@ def resolved(study, name: str, root: Path, seed: int = 0) -> dict:
 def test_every_variant_is_a_valid_train_config(study, tmp_path):
     load_builtins()
     names = [v.name for v in study.VARIANTS]
-    assert len(set(names)) == len(names) == 20
+    assert len(set(names)) == len(names) == 21
     for name in names:
         cfg = resolved(study, name, tmp_path)
         assert cfg["steps"] == study.BY_NAME[name].steps and cfg["train_data"]["split"] == "train"
@@ -128,6 +128,10 @@ def test_timepillars_variants_follow_the_protocol(study, tmp_path):
         k_min = 1 if name == "timepillars_c1" else 0
         assert (cfg["cycle"]["k_min"], cfg["cycle"]["k_max"], cfg["eval"]["past_scans"]) == (k_min, 10, 2)
     assert resolved(study, "timepillars_conv", tmp_path)["optim"]["lr"] == 0.001
+    # the memory trained to write: the keyframe's loss reaches back through 3 scans; the others cut at the warm-up
+    assert {n: resolved(study, n, tmp_path)["cycle"]["grad_steps"] for n in
+            ("timepillars_skip", "timepillars_skip_bptt", "timepillars_conv")} == {
+        "timepillars_skip": 1, "timepillars_skip_bptt": 3, "timepillars_conv": 1}
     assert resolved(study, "timepillars_c3", tmp_path)["optim"]["lr"] == 0.0005
     assert study.lineage("timepillars_c3")[-3:] == ["timepillars_c1", "timepillars_conv", "timepillars_c3"]
     motion = {n: resolved(study, n, tmp_path)["model"]["motion"] for n in

@@ -245,11 +245,7 @@ def timepillars_model(v: Variant) -> dict[str, Any]:
 
     load_builtins()
     if (v.motion, v.placement) == ("conv", "after_backbone"):
-        cfg = MODELS.preset_config("timepillars", "lite-120m")
-        if v.head_skip:
-            cfg["head_skip"] = True
-            cfg["head"] = {**cfg["head"], "in_channels": (sum(cfg["backbone"]["num_upsample_filters"])
-                                                          + cfg["memory"]["hidden_channels"])}
+        cfg = MODELS.preset_config("timepillars", "lite-120m-skip" if v.head_skip else "lite-120m")
     elif v.head_skip:
         raise ValueError(f"{v.name}: head_skip is only studied with the conv motion after the backbone")
     else:
@@ -497,6 +493,10 @@ SHIPPED = {  # weights name -> (variant, model, summary)
     "mf_pointpillars-lite-120m-synth-v2": ("mf_pointpillars", "mf_pointpillars",
                                            "MF PointPillars lite-120m, 3 motion-compensated scans, second "
                                            "synthetic world"),
+    "timepillars-lite-120m-skip-synth-v3": ("timepillars_skip", "timepillars",
+                                            "TimePillars lite-120m, the head reading the backbone beside the "
+                                            "memory (preset lite-120m-skip), from PointPillars v3, second "
+                                            "synthetic world"),
     "timepillars-lite-120m-synth-v2": ("timepillars_conv", "timepillars",
                                        "TimePillars lite-120m, conv motion + aux task, warm-ups of 1-10 scans, from "
                                        "the PointPillars weights, second synthetic world"),
@@ -583,6 +583,11 @@ def calibrate_variants(names: list[str], seeds: list[int] | None, root: Path) ->
     return 0
 
 
+def shipped_preset(variant: str) -> str:
+    """The model preset a variant's shipped weights are built from: `lite-120m`, or `lite-120m-skip` with head_skip."""
+    return "lite-120m-skip" if BY_NAME[variant].head_skip else "lite-120m"
+
+
 def shipped_entry(name: str, variant: str, model: str, summary: str, root: Path, path: Path, make: Any) -> Any:
     """The index entry of a variant's weights at `path`: its test metrics and how to remake them."""
     result = json.loads((root / variant / "test.json").read_text())
@@ -591,11 +596,17 @@ def shipped_entry(name: str, variant: str, model: str, summary: str, root: Path,
     if init:  # the training machine's path, as the study's layout names it
         cfg["transfer"]["init_from"] = str(Path(init).relative_to(root.parent.parent)) \
             if Path(init).is_relative_to(root.parent.parent) else init
+    preset = shipped_preset(variant)
+    from tp_plugin.registries import MODELS, load_builtins
+
+    load_builtins()
+    if MODELS.validate(cfg["model"]) != MODELS.validate({"type": model, **MODELS.preset_config(model, preset)}):
+        raise SystemExit(f"[ship] {name}: {variant}'s model is not the {model} {preset} preset it would be built from")
     order = lineage(variant)
     command = "python benchmarks/study.py run --only " + " ".join(order)
     test = result["test"]
     metrics = {k: result[k] for k in ("NDS", "mAP", "mATE", "mASE", "mAOE", "classes", "bins")}
-    return make(name, model, "lite-120m", path, summary=summary, command=command, train_config=cfg,
+    return make(name, model, preset, path, summary=summary, command=command, train_config=cfg,
                 metrics=metrics,
                 evaluation={"split": "test", "frames": test["frames"], "past_scans": test["past_scans"],
                             "score_floor": test["score_floor"], "world_seed": test["world_seed"],

@@ -19,7 +19,8 @@ def test_list_shows_builtins_with_presets(capsys):
     assert main(["list", "--json"]) == 0
     rows = {row["name"]: row for row in json.loads(capsys.readouterr().out)}
     for name in BUILTINS:
-        assert not rows[name]["plugin"] and rows[name]["presets"] == ["lite-120m", "tiny", "zod-120m"]
+        extra = ["lite-120m-skip"] if name == "timepillars" else []  # the head reading the backbone too
+        assert not rows[name]["plugin"] and rows[name]["presets"] == ["lite-120m", *extra, "tiny", "zod-120m"]
     assert main(["list", "--all"]) == 0
     out = capsys.readouterr().out
     assert "backbones:" in out and "pointpillars_backbone" in out and "datasets:" in out and "synthetic" in out

@@ -99,7 +99,7 @@ def test_the_rows_name_the_real_builders_before_any_import():
     code, out, err = _tp(["list", "--all", "--json"])
     assert code == 0 and "TORCH False" in err
     rows = {(row["kind"], row["name"]): row for row in json.loads(out)}
-    assert rows[("model", "timepillars")]["presets"] == ["lite-120m", "tiny", "zod-120m"]
+    assert rows[("model", "timepillars")]["presets"] == ["lite-120m", "lite-120m-skip", "tiny", "zod-120m"]
     assert rows[("backbone", "pointpillars_backbone")]["source"] == "tp-plugin"
 
 

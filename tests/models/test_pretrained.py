@@ -36,6 +36,7 @@ SHIPPED = {"pointpillars-lite-120m-synth-v3": ("pointpillars", "lite-120m"),
            "pointpillars-lite-120m-synth-v1": ("pointpillars", "lite-120m"),
            "mf_pointpillars-lite-120m-synth-v2": ("mf_pointpillars", "lite-120m"),
            "mf_pointpillars-lite-120m-synth-v1": ("mf_pointpillars", "lite-120m"),
+           "timepillars-lite-120m-skip-synth-v3": ("timepillars", "lite-120m-skip"),
            "timepillars-lite-120m-synth-v2": ("timepillars", "lite-120m"),
            "timepillars-lite-120m-synth-v1": ("timepillars", "lite-120m")}
 

@@ -27,7 +27,7 @@ from typing import Any
 
 from .errors import CLIError
 
-WEIGHTS = "timepillars-lite-120m-synth-v2"
+WEIGHTS = "timepillars-lite-120m-skip-synth-v3"
 BASELINE = "pointpillars-lite-120m-synth-v3"
 TARGET = "orin-dla-trt10"
 SCANS = 3  # each keyframe after its 2 past scans, as the weights were trained and evaluated

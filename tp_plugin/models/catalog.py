@@ -20,6 +20,7 @@ from tp_plugin.registries import BACKBONES, ENCODERS, HEADS, MEMORY, MODELS, MOT
 
 M = "tp_plugin.models"
 DETECTOR_PRESETS = ("lite-120m", "tiny", "zod-120m")
+TIMEPILLARS_PRESETS = ("lite-120m", "lite-120m-skip", "tiny", "zod-120m")
 """The preset names of every built-in detector (the PRESETS of its `*_config` module)."""
 
 
@@ -81,5 +82,5 @@ MODELS.register_lazy(
     "timepillars", f"{M}.detectors.timepillars:build_timepillars",
     config=f"{M}.detectors.timepillars_config:TimePillarsConfig",
     presets=f"{M}.detectors.timepillars_config:PRESETS",
-    preset_names=DETECTOR_PRESETS,
+    preset_names=TIMEPILLARS_PRESETS,
     summary="TimePillars: pillars, backbone, ConvGRU memory with an ego-motion-compensated state, anchor-free head")

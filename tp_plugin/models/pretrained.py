@@ -3,7 +3,7 @@
     from tp_plugin.models.pretrained import build_model, list_weights
 
     [w.name for w in list_weights("timepillars")]      # what `tp weights --model timepillars` lists
-    model = build_model("timepillars", weights="timepillars-lite-120m-synth-v2")  # eval mode
+    model = build_model("timepillars", weights="timepillars-lite-120m-skip-synth-v3")  # eval mode
 
 Every load checks the file's sha256 against the index first, then loads strictly (load_weights).
 The index itself (reading, validation, listing, fit checks) is torch-free and lives in

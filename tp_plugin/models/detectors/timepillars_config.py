@@ -136,6 +136,11 @@ PRESETS = {
     # per scan as PointPillars: N_t covers one paper-world keyframe inside the range (docs/training.md)
     "lite-120m": timepillars_overrides(LITE_120M_CHANNELS, LITE_120M_GRID, 100_000, backbone=LITE_120M_STRIDES),
 }
+PRESETS["lite-120m-skip"] = {**PRESETS["lite-120m"], "head_skip": True,
+                             "head": {**PRESETS["lite-120m"]["head"], "in_channels": 6 * LITE_120M_CHANNELS
+                                      + PRESETS["lite-120m"]["memory"]["hidden_channels"]}}
+"""`lite-120m` with the head reading the backbone's 96 channels beside the 16-channel state (`head_skip`): the
+architecture of `timepillars-lite-120m-skip-synth-v3`, trained from PointPillars v3 with `transfer.widen`."""
 
 
 def variant_config(preset: str, motion: str = "conv", placement: str = "after_backbone",

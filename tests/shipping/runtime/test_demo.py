@@ -30,7 +30,7 @@ def test_demo_runs_end_to_end(tmp_path):
     assert "dense.onnx passes orin-dla-trt10 lint (0 errors), onnxruntime parity ok" in done.stdout
     summary = json.loads((out / "summary.json").read_text())
     entry = get_weights(demo.WEIGHTS)
-    assert summary["model"] == "timepillars" and summary["preset"] == "lite-120m"
+    assert summary["model"] == "timepillars" and summary["preset"] == entry.preset == "lite-120m-skip"
     assert summary["weights"] == entry.name and summary["sha256"] == entry.sha256
     assert summary["export"]["verdict"] == "pass" and summary["export"]["counts"]["error"] == 0
     assert summary["parity"]["passed"] and summary["parity"]["steps"] == 10
@@ -52,7 +52,7 @@ def test_demo_runs_end_to_end(tmp_path):
         assert set(shown["mAP_by_bin"]) == {"0-50", "50-100", "100-inf"}
         assert f"{name:<13} {shown['NDS']:>6.3f} {shown['mAP']:>6.3f}" in done.stdout
     assert "PASS" in (out / "lint_dense.txt").read_text()
-    assert "# tp demo: timepillars (lite-120m)" in (out / "summary.md").read_text()
+    assert "# tp demo: timepillars (lite-120m-skip)" in (out / "summary.md").read_text()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["demo"]  # nothing written outside --out
     # step 7: the real Ouster drive of the checkout, its figures re-derived from the written detections
     real = summary["real_drive"]

@@ -110,7 +110,7 @@ TP_C3_OPTIM = {**PP_MORE_OPTIM, "lr": 0.0005}
 features the head was fitted to move slowly."""
 ABLATION_STEPS = 1200  # every ablation row, its own conv reference included
 SKIP_STEPS = 5000
-"""TimePillars with head_skip: one cosine that one session fits alone on this machine (about 0.45 s a step)."""
+"""TimePillars with head_skip: one cosine that one session fits (0.6-1.3 s a step on 1 thread beside another run)."""
 NEG_STEPS = 2000
 LONG_STEPS = 6000
 NEG_WORLD = {"clutter": 1.5, "scenes": [{"type": k, "weight": w, "empty": 0.15} for k, w in
@@ -194,9 +194,6 @@ VARIANTS: tuple[Variant, ...] = (
             SKIP_STEPS, 240, init_weights="pointpillars-lite-120m-synth-v3", head_skip=True,
             overrides={"optim": PP_MORE_OPTIM, "cycle": TP_MAIN_CYCLE, "eval": {"every": 1000, "frames": 60,
                                                                                   "past_scans": SCANS - 1}}),
-    # the same with the whole backbone frozen (its upsampling too) at half the peak rate: the first one's val mAP
-    # fell from PointPillars v3's 0.358 at its step 0 (the same maps) to 0.311 at step 1,000, with the head and the
-    # upsampling the PointPillars features come from trained at 0.001 on the 1,000 scenes of TimePillars' cache
     # head_skip with the memory trained to write (cycle.grad_steps 3: the keyframe's loss reaches the GRU through
     # the two scans before it): with grad_steps 1 the warm-up runs under no_grad and the GRU only learns the update
     # that is best for the one scan it is trained on, and with head_skip the current scan needs no memory at all,
@@ -206,6 +203,9 @@ VARIANTS: tuple[Variant, ...] = (
             (), 4000, 240, init_weights="pointpillars-lite-120m-synth-v3", head_skip=True,
             overrides={"optim": PP_MORE_OPTIM, "cycle": {**TP_MAIN_CYCLE, "grad_steps": 3},
                        "eval": {"every": 1000, "frames": 60, "past_scans": SCANS - 1}}),
+    # the same with the whole backbone frozen (its upsampling too) at half the peak rate: the first one's val mAP
+    # fell from PointPillars v3's 0.358 at its step 0 (the same maps) to 0.311 at step 1,000, with the head and the
+    # upsampling the PointPillars features come from trained at 0.001 on the 1,000 scenes of TimePillars' cache
     Variant("timepillars_skip_frozen", "timepillars", "TimePillars, head on backbone + memory, backbone frozen", (),
             SKIP_STEPS, 240, init_weights="pointpillars-lite-120m-synth-v3", head_skip=True,
             freeze=("encoder", "dense.backbone"),
@@ -245,7 +245,7 @@ def timepillars_model(v: Variant) -> dict[str, Any]:
 
     load_builtins()
     if (v.motion, v.placement) == ("conv", "after_backbone"):
-        cfg = MODELS.preset_config("timepillars", "lite-120m-skip" if v.head_skip else "lite-120m")
+        cfg = MODELS.preset_config("timepillars", model_preset(v))
     elif v.head_skip:
         raise ValueError(f"{v.name}: head_skip is only studied with the conv motion after the backbone")
     else:
@@ -255,6 +255,12 @@ def timepillars_model(v: Variant) -> dict[str, Any]:
         if v.start == "nowarp":
             cfg["motion"]["init_cell_size"] = None
     return {"type": "timepillars", **cfg}
+
+
+def model_preset(v: Variant) -> str:
+    """The model preset a variant trains (and its shipped weights are built from): `lite-120m`, or
+    `lite-120m-skip` with head_skip."""
+    return "lite-120m-skip" if v.head_skip else "lite-120m"
 
 
 def lineage(name: str) -> list[str]:
@@ -583,11 +589,6 @@ def calibrate_variants(names: list[str], seeds: list[int] | None, root: Path) ->
     return 0
 
 
-def shipped_preset(variant: str) -> str:
-    """The model preset a variant's shipped weights are built from: `lite-120m`, or `lite-120m-skip` with head_skip."""
-    return "lite-120m-skip" if BY_NAME[variant].head_skip else "lite-120m"
-
-
 def shipped_entry(name: str, variant: str, model: str, summary: str, root: Path, path: Path, make: Any) -> Any:
     """The index entry of a variant's weights at `path`: its test metrics and how to remake them."""
     result = json.loads((root / variant / "test.json").read_text())
@@ -596,7 +597,7 @@ def shipped_entry(name: str, variant: str, model: str, summary: str, root: Path,
     if init:  # the training machine's path, as the study's layout names it
         cfg["transfer"]["init_from"] = str(Path(init).relative_to(root.parent.parent)) \
             if Path(init).is_relative_to(root.parent.parent) else init
-    preset = shipped_preset(variant)
+    preset = model_preset(BY_NAME[variant])
     from tp_plugin.registries import MODELS, load_builtins
 
     load_builtins()

@@ -136,9 +136,16 @@ PRESETS = {
     # per scan as PointPillars: N_t covers one paper-world keyframe inside the range (docs/training.md)
     "lite-120m": timepillars_overrides(LITE_120M_CHANNELS, LITE_120M_GRID, 100_000, backbone=LITE_120M_STRIDES),
 }
-PRESETS["lite-120m-skip"] = {**PRESETS["lite-120m"], "head_skip": True,
-                             "head": {**PRESETS["lite-120m"]["head"], "in_channels": 6 * LITE_120M_CHANNELS
-                                      + PRESETS["lite-120m"]["memory"]["hidden_channels"]}}
+
+
+def with_head_skip(cfg: dict) -> dict:
+    """A timepillars config (after the backbone) with `head_skip`: the head widened to the backbone's output
+    channels + memory.hidden_channels."""
+    width = sum(cfg["backbone"]["num_upsample_filters"]) + cfg["memory"]["hidden_channels"]
+    return {**cfg, "head_skip": True, "head": {**cfg["head"], "in_channels": width}}
+
+
+PRESETS["lite-120m-skip"] = with_head_skip(PRESETS["lite-120m"])
 """`lite-120m` with the head reading the backbone's 96 channels beside the 16-channel state (`head_skip`): the
 architecture of `timepillars-lite-120m-skip-synth-v3`, trained from PointPillars v3 with `transfer.widen`."""
 
@@ -161,8 +168,7 @@ def variant_config(preset: str, motion: str = "conv", placement: str = "after_ba
     if placement == "before_backbone":
         cfg["head"] = {**cfg["head"], "in_channels": sum(cfg["backbone"]["num_upsample_filters"])}
     if head_skip:
-        cfg["head_skip"] = True
-        cfg["head"] = {**cfg["head"], "in_channels": sum(cfg["backbone"]["num_upsample_filters"]) + hidden}
+        cfg = with_head_skip(cfg)
     if motion == "conv":
         shift = required_shift_cells(mem)
         cfg["motion"] = {"type": "conv", "channels": hidden, "max_shift_cells": shift, "init_cell_size": mem.cell_size,

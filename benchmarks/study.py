@@ -80,6 +80,7 @@ class Variant:
     data: dict[str, Any] = field(default_factory=dict)  # merged into the config's "data" section
     world: dict[str, Any] = field(default_factory=dict)  # merged into "train_data" only: val and test keep the world
     head_skip: bool = False  # TimePillars: the head reads the backbone's output beside the hidden state
+    widen: tuple[str, ...] = ()  # transfer.widen entries besides head_skip's (e.g. MF's time lag column)
 
     def run_name(self, seed: int) -> str:
         return self.name if seed == 0 else f"{self.name}-s{seed}"
@@ -112,6 +113,7 @@ ABLATION_STEPS = 1200  # every ablation row, its own conv reference included
 SKIP_STEPS = 5000
 """TimePillars with head_skip: one cosine that one session fits (0.6-1.3 s a step on 1 thread beside another run)."""
 NEG_STEPS = 2000
+MF_PP3_STEPS = 4000  # about 0.7 s a step on 1 thread (mf_pointpillars_neg's median): one session's training
 LONG_STEPS = 6000
 NEG_WORLD = {"clutter": 1.5, "scenes": [{"type": k, "weight": w, "empty": 0.15} for k, w in
                                         (("street", 0.3), ("junction", 0.3), ("parking_lot", 0.15),
@@ -180,6 +182,16 @@ VARIANTS: tuple[Variant, ...] = (
             180, init="pointpillars_neg", world=NEG_WORLD, data={"sparse_boxes": "background"},
             overrides={"optim": PP_MORE_OPTIM, "eval": {"every": 3000, "frames": 60},
                        "checkpoint": {"every": 500, "keep_last": 3}}),
+    # MF PointPillars from PointPillars v3 with its encoder's first layer widened by a zero column at the time
+    # lag's place (transfer.widen encoder.linear@4): step 0 is PointPillars v3 run on the three aggregated scans,
+    # where the MF runs before restarted that layer (and the MF v2 weights drew 6 unsupported boxes on an Ouster
+    # frame, PointPillars v3 at most 5). Half the peak rate of the cosines before: a continuation
+    Variant("mf_pointpillars_pp3", "mf_pointpillars", "MF PointPillars, from PointPillars v3 (time lag widened in)",
+            (), MF_PP3_STEPS, 150, init_weights="pointpillars-lite-120m-synth-v3", world=NEG_WORLD,
+            widen=("encoder.linear@4",), data={"sparse_boxes": "background"},
+            overrides={"optim": {**PP_MORE_OPTIM, "lr": 0.0005}, "eval": {"every": 2000, "frames": 60},
+                       "schedule": {"type": "cosine", "warmup_steps": 100, "min_lr_ratio": 0.01},
+                       "checkpoint": {"every": 250, "keep_last": 3}}),
     # TimePillars on the long PointPillars' frozen encoder and backbone: one cosine of 2,500 steps (what a session
     # had left beside the MF run) at the shipped config's peak rate with cold starts in the cycle (k in [0, 10]);
     # the main TimePillars took two cosines (6,000 steps) on the older PointPillars
@@ -211,6 +223,14 @@ VARIANTS: tuple[Variant, ...] = (
             freeze=("encoder", "dense.backbone"),
             overrides={"optim": TP_C3_OPTIM, "cycle": TP_MAIN_CYCLE, "eval": {"every": 1000, "frames": 60,
                                                                                 "past_scans": SCANS - 1}}),
+    # head_skip with the backbone's blocks trained too (only the encoder frozen) at half the peak rate, 2 scans
+    # backpropagated: with the blocks frozen, the memory can only keep what one scan's PointPillars features
+    # say, and it added less than 0.01 mAP (timepillars_skip: 0.348 / 0.352 / 0.352 after 0 / 2 / 10 past scans
+    # on 60 val frames), while MF PointPillars' aggregate lifts Pedestrian AP at 50-100 m from 0.07 to 0.16
+    Variant("timepillars_skip_open", "timepillars", "TimePillars, head on backbone + memory, backbone trained", (),
+            3000, 240, init_weights="pointpillars-lite-120m-synth-v3", head_skip=True, freeze=("encoder",),
+            overrides={"optim": TP_C3_OPTIM, "cycle": {**TP_MAIN_CYCLE, "grad_steps": 2},
+                       "eval": {"every": 1000, "frames": 60, "past_scans": SCANS - 1}}),
     # ablations at one shorter budget, in the order they run: Table 2 (aux task), Table 1 (GRU placement),
     # the motion rows of Table 3b, then Table 2's no-warp starts (their time cap is 40 minutes: other work shared
     # the 2 cores while they trained; the step budget is the same 1,200 as every ablation's)
@@ -298,8 +318,10 @@ def train_config(v: Variant, seed: int, root: Path) -> dict[str, Any]:
     start = start_weights(v, seed, root)
     if start is not None:  # TimePillars keeps the modules of its start frozen, the others train them all
         cfg["transfer"] = {"init_from": str(start), "freeze": list(v.freeze) if v.model == "timepillars" else []}
-        if v.head_skip:  # the PointPillars head fills the backbone's input channels, the memory's start at zero
-            cfg["transfer"]["widen"] = ["dense.head"]
+        # head_skip: the PointPillars head fills the backbone's input channels, the memory's start at zero
+        widen = [*(["dense.head"] if v.head_skip else []), *v.widen]
+        if widen:
+            cfg["transfer"]["widen"] = widen
     if v.model == "timepillars":
         cfg["model"] = timepillars_model(v)
         # the shipped cycle (k in [1, 10] past scans warm the memory, then the annotated keyframe); the val

@@ -37,7 +37,7 @@ def resolved(study, name: str, root: Path, seed: int = 0) -> dict:
 def test_every_variant_is_a_valid_train_config(study, tmp_path):
     load_builtins()
     names = [v.name for v in study.VARIANTS]
-    assert len(set(names)) == len(names) == 21
+    assert len(set(names)) == len(names) == 23
     for name in names:
         cfg = resolved(study, name, tmp_path)
         assert cfg["steps"] == study.BY_NAME[name].steps and cfg["train_data"]["split"] == "train"
@@ -97,6 +97,12 @@ def test_a_variant_starts_from_shipped_weights_and_trains_on_its_own_world(study
     assert mf["transfer"] == {"init_from": str(tmp_path / "pointpillars_neg" / "best.safetensors"), "freeze": [],
                               "widen": []}
     assert {**mf["train_data"], "num_frames": 0} == {**neg["train_data"], "num_frames": 0}
+    # the MF from the shipped PointPillars v3: its encoder's first layer widened by the time lag's column
+    pp3 = resolved(study, "mf_pointpillars_pp3", tmp_path)
+    assert pp3["transfer"] == {"init_from": str(get_weights("pointpillars-lite-120m-synth-v3").path), "freeze": [],
+                               "widen": ["encoder.linear@4"]}
+    assert pp3["train_data"] == mf["train_data"] and pp3["val_data"] == neg["val_data"]
+    assert study.lineage("mf_pointpillars_pp3") == [*study.lineage("pointpillars_long"), "mf_pointpillars_pp3"]
 
 
 def test_timepillars_variants_follow_the_protocol(study, tmp_path):
@@ -120,7 +126,8 @@ def test_timepillars_variants_follow_the_protocol(study, tmp_path):
         else:
             assert cfg["transfer"]["widen"] == [] and not cfg["model"].get("head_skip")
             assert cfg["transfer"]["init_from"] == str(tmp_path / f"{start}-s1" / "best.safetensors")
-        frozen = {"timepillars_c3": ["encoder"], "timepillars_skip_frozen": ["encoder", "dense.backbone"]}.get(
+        frozen = {"timepillars_c3": ["encoder"], "timepillars_skip_frozen": ["encoder", "dense.backbone"],
+                  "timepillars_skip_open": ["encoder"]}.get(
             name, ["encoder", "dense.backbone.blocks"])
         assert cfg["transfer"]["freeze"] == frozen, name
         # trained for streams that do not end (the shipped cycle, k in [0, 10]; the first cosine as it was

@@ -192,7 +192,9 @@ def transfer_weights(model: nn.Module, path_or_state: PathLike | Mapping[str, to
     to load. `widen` (the same forms) names tensors whose input width grew (dim 1 larger in the model, every
     other dim equal, e.g. a head that reads more channels): the file's tensor loads into the leading input
     channels and the new ones start at zero, so the module computes what it computed on the old inputs.
-    NaN/inf anywhere in the source is refused like in load_weights.
+    An entry ``PATTERN@N`` puts the new channels at input column N instead (the file's first N columns
+    before them, the rest after): e.g. ``encoder.linear@4`` for an encoder whose point columns gained a time
+    lag after x, y, z, intensity. NaN/inf anywhere in the source is refused like in load_weights.
     """
     target = unwrap(model)
     if isinstance(path_or_state, WeightsFile):
@@ -202,6 +204,7 @@ def transfer_weights(model: nn.Module, path_or_state: PathLike | Mapping[str, to
     else:
         source, where = read_weights(path_or_state).state, f"checkpoint {path_or_state}"
     check_finite(source, where)
+    widen_at = [parse_widen(entry) for entry in widen]
     own = target.state_dict()
     report = TransferReport(missing=[k for k in own if k not in source])
     load: dict[str, torch.Tensor] = {}
@@ -214,9 +217,12 @@ def transfer_weights(model: nn.Module, path_or_state: PathLike | Mapping[str, to
         elif tensor.shape == own[name].shape:
             report.transferred.append(name)
             load[name] = tensor
-        elif _matches(name, widen) and _widens(tuple(tensor.shape), tuple(own[name].shape)):
+        elif (at := _widen_column(name, widen_at, tensor.shape[1])) is not None and _widens(
+                tuple(tensor.shape), tuple(own[name].shape)):
             wide = torch.zeros_like(own[name])
-            wide[:, : tensor.shape[1]] = tensor.to(wide.dtype)
+            grown = own[name].shape[1] - tensor.shape[1]
+            wide[:, :at] = tensor[:, :at].to(wide.dtype)
+            wide[:, at + grown:] = tensor[:, at:].to(wide.dtype)
             report.transferred.append(name)
             report.widened.append(name)
             load[name] = wide
@@ -224,6 +230,30 @@ def transfer_weights(model: nn.Module, path_or_state: PathLike | Mapping[str, to
             report.shape_mismatch.append((name, tuple(tensor.shape), tuple(own[name].shape)))
     target.load_state_dict(load, strict=False)
     return report
+
+
+def parse_widen(entry: str) -> tuple[str, int | None]:
+    """A `widen` entry as (pattern, column): ``PATTERN`` (new input channels after the file's) or
+    ``PATTERN@N`` (inserted at input column N); ValueError naming a malformed one."""
+    pattern, sep, column = entry.rpartition("@")
+    if not sep:
+        return entry, None
+    if not pattern or not column.isdigit():
+        raise ValueError(f"widen entry {entry!r}: expected PATTERN or PATTERN@N with N a column index, "
+                         f"e.g. 'encoder.linear@4'")
+    return pattern, int(column)
+
+
+def _widen_column(name: str, widen: Sequence[tuple[str, int | None]], width: int) -> int | None:
+    """The input column where `name`'s new channels go (its file width: appended), None when no entry names it;
+    ValueError when an entry's column lies beyond the file tensor's input width."""
+    for pattern, column in widen:
+        if _matches(name, (pattern,)):
+            if column is not None and column > width:
+                raise ValueError(f"widen {pattern}@{column}: {name} has {width} input columns in the file, "
+                                 f"so the new ones go in at column 0..{width}")
+            return width if column is None else column
+    return None
 
 
 def _matches(name: str, patterns: Sequence[str]) -> bool:

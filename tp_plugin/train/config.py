@@ -68,7 +68,17 @@ class TransferConfig(ConfigModel):
     freeze: tuple[str, ...] = Field((), description="module paths to freeze, e.g. encoder, dense.backbone.blocks.0")
     widen: tuple[str, ...] = Field((), description="tensors (names, module prefixes or globs) whose input width "
                                    "grew, e.g. dense.head for a TimePillars head_skip from a PointPillars: the "
-                                   "file's weights fill the leading input channels, the new ones start at zero")
+                                   "file's weights fill the leading input channels, the new ones start at zero; "
+                                   "PATTERN@N inserts the new ones at input column N, e.g. encoder.linear@4 for "
+                                   "an MF PointPillars (time lag after x, y, z, intensity) from a PointPillars")
+
+    @model_validator(mode="after")
+    def _check_widen(self) -> TransferConfig:
+        from tp_plugin.models.weights import parse_widen
+
+        for entry in self.widen:
+            parse_widen(entry)
+        return self
 
 
 class EvalConfig(ConfigModel):

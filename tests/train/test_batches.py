@@ -124,3 +124,43 @@ def test_sparse_boxes_without_counts_use_the_keyframe_points() -> None:
     assert sparse_boxes_dropped(frame, None, 3).boxes.track_id.tolist() == [1]
     assert sparse_boxes_dropped(frame, None, 2) is frame
     assert sparse_boxes_dropped(frame, np.array([[0], [5]]), 1).boxes.track_id.tolist() == [1]  # none inside
+
+
+def _inside_oriented(points: np.ndarray, boxes: Boxes) -> np.ndarray:
+    """Brute force: each box's count of points inside it (rotated into the box frame), (M,)."""
+    out = []
+    for c, size, yaw in zip(boxes.center, boxes.size, boxes.yaw, strict=True):
+        d = points[:, :3] - c
+        cs, sn = np.cos(yaw), np.sin(yaw)
+        local = np.c_[cs * d[:, 0] + sn * d[:, 1], -sn * d[:, 0] + cs * d[:, 1], d[:, 2]]
+        out.append(int(np.all(np.abs(local) <= size / 2, axis=1).sum()))
+    return np.asarray(out, int)
+
+
+@pytest.mark.parametrize("mode", ["background", "ignore"])
+def test_boxes_thinned_by_beam_subsampling_follow_the_sparse_rule(tmp_path: Path, mode: str) -> None:
+    """Every sample seen through every fourth beam: no positive is left with fewer than min_points points of
+    its keyframe (a brute-force count in the oriented box), and some boxes that had enough before the
+    thinning are gone (background) or ignored."""
+    cfg = DATASETS.preset_config("synthetic", "fast")
+    cfg.update({"num_past": 0, "num_frames": 4})
+    ds = DATASETS.build(cfg)
+    s = ds.settings
+    aug = AugmentConfig(flip_y_prob=0.0, max_yaw=0.0, scale_range=0.0, translation=0.0,
+                        points={"beam_subsample_prob": 1.0, "beam_factors": [4], "min_beams": 1, "max_dropout": 0.0},
+                        gt_sampling={"enabled": False})
+    frames = TrainFrames(RenderCache(ds, tmp_path), single_scan_model(tuple(s.x_range), tuple(s.y_range)), aug,
+                         min_points=3, sparse_boxes=mode)
+    thinned = 0
+    for index in range(4):
+        rendered = ds.render(index)
+        enough = rendered.frame.boxes.select(np.flatnonzero(rendered.point_counts[:, 0] >= 3))
+        got = frames[SampleRequest(index, 0, 7)].frame
+        positive = got.boxes.select(np.flatnonzero(~got.boxes.ignore))
+        assert (_inside_oriented(got.key.points, positive) >= 3).all()
+        if mode == "background":
+            assert not got.boxes.ignore.any()
+            thinned += len(enough) - len(got.boxes)
+        else:
+            thinned += len(enough) - len(positive)
+    assert thinned > 0

@@ -95,7 +95,7 @@ def test_config_is_validated() -> None:
 
 
 def test_a_box_whose_every_point_is_gone_becomes_ignore() -> None:
-    from tp_plugin.train.point_augment import emptied_boxes_ignored
+    from tp_plugin.train.point_augment import thinned_boxes
 
     rng = np.random.default_rng(6)
     on_odd = np.c_[rng.uniform(9.0, 11.0, (30, 2)), rng.uniform(0.3, 1.5, 30), np.ones(30)]  # seen by odd beams
@@ -106,6 +106,47 @@ def test_a_box_whose_every_point_is_gone_becomes_ignore() -> None:
                   [0, 0, 2], ignore=[False, False, True])
     before = Frame(Scan(points, 0.0, np.eye(4), beam), [], boxes, "f")
     after = Frame(augment_scan_points(before.key, PointDraw(factor=2, offset=0), rng), [], boxes, "f")
-    assert emptied_boxes_ignored(before, after).ignore.tolist() == [True, False, True]
+    assert thinned_boxes(before, after).ignore.tolist() == [True, False, True]
     out = augment_points(before, PointAugmentConfig(max_dropout=0.0), rng)
     assert out is before and out.boxes.ignore.tolist() == [False, False, True]
+
+
+def _cluster(rng: np.random.Generator, x: float, beams: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """One point per listed beam inside the 1 x 1 x 2 m box centred at (x, 0, 1)."""
+    pts = np.c_[x + rng.uniform(-0.3, 0.3, len(beams)), rng.uniform(-0.3, 0.3, len(beams)),
+                rng.uniform(0.2, 1.8, len(beams)), np.ones(len(beams))]
+    return pts.astype(np.float32), np.asarray(beams)
+
+
+def test_a_box_thinned_below_min_points_is_sparse_ignored_or_background() -> None:
+    """Every fourth beam kept (offset 0). Per box, its points per scan and what must become of it at
+    min_points 3: the oracle is the beam arithmetic of each cluster."""
+    from tp_plugin.train.point_augment import thinned_boxes
+
+    rng = np.random.default_rng(2)
+    key_beams = {"A": [0, 1, 2, 3], "B": [0, 4, 8, 1, 2], "C": [1, 2], "D": [0, 1], "E": [0], "F": [1, 2, 3, 5]}
+    past_beams = {"A": [], "B": [], "C": [], "D": [], "E": [4, 8, 5], "F": [1, 2, 3]}
+    # kept points after the draw: A 1 of 4 (sparse), B 3 of 5 (kept), C 0 of 2 (emptied), D 1 of 2 (below 3
+    # before: the rule before augmentation's business, left), E 1 + 2 of 1 + 3 (kept: past scans count),
+    # F 0 of 7 (emptied)
+    keys, pasts = zip(*[(_cluster(rng, 10.0 * i, key_beams[n]), _cluster(rng, 10.0 * i, past_beams[n]))
+                        for i, n in enumerate("ABCDEF")], strict=True)
+    key = Scan(np.concatenate([k[0] for k in keys]), 0.0, np.eye(4), np.concatenate([k[1] for k in keys]))
+    past = Scan(np.concatenate([p[0] for p in pasts]), -0.1, np.eye(4), np.concatenate([p[1] for p in pasts]))
+    boxes = Boxes([[10.0 * i, 0.0, 1.0] for i in range(6)], [[1.0, 1.0, 2.0]] * 6, [0.0] * 6, [2] * 6)
+    before = Frame(key, [past], boxes, "f")
+    draw = PointDraw(factor=4, offset=0)
+    after = Frame(augment_scan_points(key, draw, rng), [augment_scan_points(past, draw, rng)], boxes, "f")
+    sparse = [True, False, True, False, False, True]
+    assert thinned_boxes(before, after, min_points=3).ignore.tolist() == sparse
+    dropped = thinned_boxes(before, after, min_points=3, drop_sparse=True)
+    np.testing.assert_array_equal(dropped.center, boxes.center[~np.array(sparse)])
+    assert not dropped.ignore.any()
+    assert thinned_boxes(before, after).ignore.tolist() == [False, False, True, False, False, True]  # min 1
+    cfg = PointAugmentConfig(beam_subsample_prob=1.0, beam_factors=(4,), min_beams=1)
+    positives = Frame(key, [past], boxes.select(np.array([0, 1, 4, 5])), "f")  # what the rule before left
+    for seed in range(20):  # through augment_points: the drawn offset decides; no box kept under 3 points
+        out = augment_points(positives, cfg, np.random.default_rng(seed), min_points=3, drop_sparse=True)
+        for c in out.boxes.center:
+            inside = [np.all(np.abs(s.points[:, :3] - c) < [0.5, 0.5, 1.0], axis=1) for s in (out.key, *out.past)]
+            assert sum(int(i.sum()) for i in inside) >= 3

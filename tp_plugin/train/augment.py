@@ -117,13 +117,15 @@ def apply_augmentation(frame: Frame, aug: Augmentation) -> Frame:
 
 
 def augment_frame(frame: Frame, cfg: AugmentConfig, rng: np.random.Generator, bank: ObjectBank | None = None,
-                  region: tuple[tuple[float, float], tuple[float, float]] | None = None) -> Frame:
+                  region: tuple[tuple[float, float], tuple[float, float]] | None = None, min_points: int = 1,
+                  drop_sparse: bool = False) -> Frame:
     """The whole augmentation of one sample, drawn from `rng` (a new Frame; the input is untouched):
     ground-truth sampling from `bank` inside `region` (x_range, y_range) when enabled and given, then the
-    global transform, then beam subsampling and point dropout."""
+    global transform, then beam subsampling and point dropout (boxes thinned below `min_points` ignored, or
+    dropped with `drop_sparse`: point_augment.thinned_boxes)."""
     if cfg.enabled and cfg.gt_sampling.enabled and bank is not None and len(bank):
         if region is None:
             raise ValueError("ground-truth sampling needs the annotated region (x_range, y_range)")
         frame = paste_objects(frame, bank, cfg.gt_sampling, rng, *region)
     frame = apply_augmentation(frame, sample_augmentation(cfg, rng))
-    return augment_points(frame, cfg.points, rng) if cfg.enabled else frame
+    return augment_points(frame, cfg.points, rng, min_points, drop_sparse) if cfg.enabled else frame

@@ -14,7 +14,10 @@ when any scan the model reads shows it, and is masked out of both losses otherwi
 Sparse boxes. With `data.min_points` above 1, a box with fewer points than that in the scans the model
 reads (the source's per-scan counts; the keyframe's points where the source does not count) is ignored
 like an unseen one: a detector is not taught to claim an object from one or two returns, which on a real
-scan are as often a pole, a leaf or noise.
+scan are as often a pole, a leaf or noise. The rule holds after augmentation too: a box that beam
+subsampling or point dropout thinned below min_points is ignored, or background with
+`sparse_boxes: background` (tp_plugin.train.point_augment.thinned_boxes); before that rule, a 32-beam
+view of a 3-point pedestrian stayed a positive on its last one or two points.
 
 Boxes. A sample is read with the boxes of its whole crop (`boxes="crop"`), so that after a rotation or a
 shift every object in the grid has its box; after augmentation only the boxes whose centre lies in the
@@ -92,7 +95,9 @@ class TrainFrames(torch.utils.data.Dataset[TrainSample]):
         cached = self.cache.frame(request.index, num_scans, boxes="crop")
         frame = self._sparse(cached.frame, cached.point_counts, self.min_points)
         rng = np.random.default_rng(request.seed)
-        frame = augment_frame(frame, self.augment, rng, self.bank, self.region) if self.augment.enabled else frame
+        if self.augment.enabled:
+            frame = augment_frame(frame, self.augment, rng, self.bank, self.region, self.min_points,
+                                  self.sparse_boxes == "background")
         return TrainSample(in_region(frame, self.region), request.seed, cached.skipped)
 
 

@@ -11,7 +11,10 @@ subsampled sees every scan through the same sparser sensor.
   point independently (the sensor's returns are independent given the geometry).
 
 A box whose points are all gone from every scan becomes `ignore`, as the dataset marks an object that no
-scan shows.
+scan shows; with the training's `data.min_points` and `sparse_boxes` (tp_plugin.train.batches), a box the
+thinning left with fewer than min_points points is treated as the sparse boxes before augmentation are
+(ignored, or background), so that a 32-beam view of a 3-point pedestrian does not stay a positive on its
+last one or two points.
 """
 
 from __future__ import annotations
@@ -82,8 +85,11 @@ def augment_scan_points(scan: Scan, draw: PointDraw, rng: np.random.Generator) -
     return _keep(scan, np.flatnonzero(keep))
 
 
-def augment_points(frame: Frame, cfg: PointAugmentConfig, rng: np.random.Generator) -> Frame:
-    """Every scan of `frame` through one draw of beam subsampling and dropout (a new Frame; boxes copied)."""
+def augment_points(frame: Frame, cfg: PointAugmentConfig, rng: np.random.Generator, min_points: int = 1,
+                   drop_sparse: bool = False) -> Frame:
+    """Every scan of `frame` through one draw of beam subsampling and dropout (a new Frame). Boxes the draw
+    thinned below `min_points` points are ignored, or dropped to background with `drop_sparse`: see
+    `thinned_boxes`."""
     beams = beam_count(frame.key)
     draw = sample_points_draw(cfg, rng, beams or None)
     if draw.factor == 1 and draw.dropout == 0:
@@ -91,32 +97,43 @@ def augment_points(frame: Frame, cfg: PointAugmentConfig, rng: np.random.Generat
     out = Frame(key=augment_scan_points(frame.key, draw, rng),
                 past=[augment_scan_points(s, draw, rng) for s in frame.past],
                 boxes=frame.boxes, frame_id=frame.frame_id)
-    out.boxes = emptied_boxes_ignored(frame, out)
+    out.boxes = thinned_boxes(frame, out, min_points, drop_sparse)
     return out
 
 
-def emptied_boxes_ignored(before: Frame, after: Frame) -> Boxes:
-    """`after`'s boxes, with those ignored that had points in `before`'s keyframe and have none left in any
-    scan of `after` (the dataset's rule: an object no scan shows is not a positive). Past scans are searched
-    with the box held static in the world (a moving object's past points may then be missed: it stays a
-    positive only if its keyframe or a static view of it keeps a point)."""
+def thinned_boxes(before: Frame, after: Frame, min_points: int = 1, drop_sparse: bool = False) -> Boxes:
+    """`after`'s boxes with the training's sparse-box rule applied to what the thinning left.
+
+    A box that had points in `before`'s keyframe is sparse when no point of it is left in any scan of
+    `after`, or when fewer than `min_points` are left of the `min_points` or more it had: sparse boxes are
+    ignored (masked out), or removed with `drop_sparse` (their cells become background, as
+    `sparse_boxes: background` does before augmentation). Points are counted in every scan, past scans
+    with the box held static in the world (a moving object's past points may be missed there; the rule
+    then acts only on what it counted before and after). A box whose positivity came from past scans
+    alone is left as it is."""
     b = after.boxes
     scans = (after.key, *after.past)
-    grids: list[PointGrid | None] = [None] * len(scans)  # built for a scan only when a box is looked up in it
+    old = (before.key, *before.past)
     key_grid = PointGrid(before.key.points)
-    ignore = b.ignore.copy()
+    grids: dict[tuple[int, int], PointGrid] = {}  # (0 before / 1 after, scan): built when first looked up
+    sparse = np.zeros(len(b.center), bool)
     for m in np.flatnonzero(~b.ignore):
         if not len(inside_near(key_grid, before.key.points, b.center[m], b.size[m], float(b.yaw[m]))):
             continue  # its positivity came from the past scans alone: left as it is
-        for k, scan in enumerate(scans):
-            grid = grids[k] = grids[k] or PointGrid(scan.points)
-            t = relative_transform(scan.pose, after.key.pose)
-            center = t[:3, :3] @ b.center[m] + t[:3, 3]
-            yaw = float(b.yaw[m] + np.arctan2(t[1, 0], t[0, 0]))
-            if len(inside_near(grid, scan.points, center, b.size[m], yaw)):
-                break
-        else:
-            ignore[m] = True
-    if not (ignore != b.ignore).any():
+        counts = []
+        for side, group in enumerate((old, scans)):
+            n = 0
+            for k, scan in enumerate(group):
+                if (side, k) not in grids:
+                    grids[side, k] = PointGrid(scan.points)
+                t = relative_transform(scan.pose, after.key.pose)
+                center = t[:3, :3] @ b.center[m] + t[:3, 3]
+                yaw = float(b.yaw[m] + np.arctan2(t[1, 0], t[0, 0]))
+                n += len(inside_near(grids[side, k], scan.points, center, b.size[m], yaw))
+            counts.append(n)
+        sparse[m] = counts[1] == 0 or counts[1] < min_points <= counts[0]
+    if not sparse.any():
         return b
-    return Boxes(b.center, b.size, b.yaw, b.label, ignore, b.track_id, b.score)
+    if drop_sparse:
+        return b.select(np.flatnonzero(~sparse))
+    return Boxes(b.center, b.size, b.yaw, b.label, b.ignore | sparse, b.track_id, b.score)

@@ -113,6 +113,7 @@ ABLATION_STEPS = 1200  # every ablation row, its own conv reference included
 SKIP_STEPS = 5000
 """TimePillars with head_skip: one cosine that one session fits (0.6-1.3 s a step on 1 thread beside another run)."""
 NEG_STEPS = 2000
+PP_THIN_STEPS = 3000  # 0.5 s a step alone on 1 thread (pointpillars_long's median)
 MF_PP3_STEPS = 4000  # about 0.7 s a step on 1 thread (mf_pointpillars_neg's median): one session's training
 LONG_STEPS = 6000
 NEG_WORLD = {"clutter": 1.5, "scenes": [{"type": k, "weight": w, "empty": 0.15} for k, w in
@@ -175,6 +176,16 @@ VARIANTS: tuple[Variant, ...] = (
             overrides={"optim": PP_MORE_OPTIM, "eval": {"every": 3000, "frames": 60},
                        "schedule": {"type": "cosine", "warmup_steps": 200, "min_lr_ratio": 0.01},
                        "checkpoint": {"every": 500, "keep_last": 3}}),
+    # a cosine from PointPillars v3 with the sparse-box rule applied after point augmentation too (boxes that beam
+    # subsampling or dropout thinned below 3 points are background): v3 trained with 6% of its Pedestrian
+    # positives on 1-2 keyframe points, and 25 of its 63 Pedestrian boxes on 30 test scenes rendered without road
+    # users had fewer than 3 points inside (3.0 boxes a frame at score >= 0.3)
+    Variant("pointpillars_thin", "pointpillars", "PointPillars, sparse rule after thinning (from v3)", (),
+            PP_THIN_STEPS, 120, init_weights="pointpillars-lite-120m-synth-v3", world={**NEG_WORLD, "num_frames": 8000},
+            data={"sparse_boxes": "background"},
+            overrides={"optim": {**PP_MORE_OPTIM, "lr": 0.0005}, "eval": {"every": 1500, "frames": 60},
+                       "schedule": {"type": "cosine", "warmup_steps": 100, "min_lr_ratio": 0.01},
+                       "checkpoint": {"every": 250, "keep_last": 3}}),
     # MF PointPillars again, from the negatives cosine and on its world, twice the main MF's steps: the main one
     # (3,000 steps) ended at test mAP 0.259, far below the PointPillars it starts from (its encoder's first layer
     # starts afresh), and drew 6 unsupported boxes on an Ouster frame

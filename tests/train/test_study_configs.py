@@ -37,7 +37,7 @@ def resolved(study, name: str, root: Path, seed: int = 0) -> dict:
 def test_every_variant_is_a_valid_train_config(study, tmp_path):
     load_builtins()
     names = [v.name for v in study.VARIANTS]
-    assert len(set(names)) == len(names) == 23
+    assert len(set(names)) == len(names) == 24
     for name in names:
         cfg = resolved(study, name, tmp_path)
         assert cfg["steps"] == study.BY_NAME[name].steps and cfg["train_data"]["split"] == "train"
@@ -102,6 +102,9 @@ def test_a_variant_starts_from_shipped_weights_and_trains_on_its_own_world(study
     assert pp3["transfer"] == {"init_from": str(get_weights("pointpillars-lite-120m-synth-v3").path), "freeze": [],
                                "widen": ["encoder.linear@4"]}
     assert pp3["train_data"] == mf["train_data"] and pp3["val_data"] == neg["val_data"]
+    thin = resolved(study, "pointpillars_thin", tmp_path)  # PointPillars v3 again, on the long cosine's world
+    assert thin["transfer"]["init_from"] == pp3["transfer"]["init_from"] and thin["transfer"]["widen"] == []
+    assert thin["train_data"] == long["train_data"] and thin["data"]["sparse_boxes"] == "background"
     assert study.lineage("mf_pointpillars_pp3") == [*study.lineage("pointpillars_long"), "mf_pointpillars_pp3"]
 
 

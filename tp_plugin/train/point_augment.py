@@ -112,26 +112,30 @@ def thinned_boxes(before: Frame, after: Frame, min_points: int = 1, drop_sparse:
     then acts only on what it counted before and after). A box whose positivity came from past scans
     alone is left as it is."""
     b = after.boxes
-    scans = (after.key, *after.past)
-    old = (before.key, *before.past)
+    sides = ((before.key, *before.past), (after.key, *after.past))
     key_grid = PointGrid(before.key.points)
     grids: dict[tuple[int, int], PointGrid] = {}  # (0 before / 1 after, scan): built when first looked up
+
+    def count(m: int, side: int) -> int:
+        """Box m's points in one side's scans, counted scan by scan until min_points are found."""
+        n = 0
+        for k, scan in enumerate(sides[side]):
+            if (side, k) not in grids:
+                grids[side, k] = PointGrid(scan.points)
+            t = relative_transform(scan.pose, after.key.pose)
+            center = t[:3, :3] @ b.center[m] + t[:3, 3]
+            yaw = float(b.yaw[m] + np.arctan2(t[1, 0], t[0, 0]))
+            n += len(inside_near(grids[side, k], scan.points, center, b.size[m], yaw))
+            if n >= min_points:
+                break
+        return n
+
     sparse = np.zeros(len(b.center), bool)
-    for m in np.flatnonzero(~b.ignore):
+    for m in np.flatnonzero(~b.ignore).tolist():
         if not len(inside_near(key_grid, before.key.points, b.center[m], b.size[m], float(b.yaw[m]))):
             continue  # its positivity came from the past scans alone: left as it is
-        counts = []
-        for side, group in enumerate((old, scans)):
-            n = 0
-            for k, scan in enumerate(group):
-                if (side, k) not in grids:
-                    grids[side, k] = PointGrid(scan.points)
-                t = relative_transform(scan.pose, after.key.pose)
-                center = t[:3, :3] @ b.center[m] + t[:3, 3]
-                yaw = float(b.yaw[m] + np.arctan2(t[1, 0], t[0, 0]))
-                n += len(inside_near(grids[side, k], scan.points, center, b.size[m], yaw))
-            counts.append(n)
-        sparse[m] = counts[1] == 0 or counts[1] < min_points <= counts[0]
+        left = count(m, 1)
+        sparse[m] = left == 0 or (left < min_points and count(m, 0) >= min_points)
     if not sparse.any():
         return b
     if drop_sparse:

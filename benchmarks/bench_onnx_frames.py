@@ -3,17 +3,20 @@
 For each (model, preset) an export directory is used (``--exports DIR``: ``DIR/MODEL-PRESET``, made with
 `tp export MODEL --preset PRESET` if missing, untrained, seed 0). Both graphs are loaded with
 tp_plugin.runtime.GraphSession (the runtime's session options) and fed one synthetic `paper` scan
-(encoder) and its BEV (dense; TimePillars also gets a warm tanh-bounded h_prev and the ego map of a
-25 m/s, 0.028 rad/scan motion). Each repeat runs every model once, in turn (interleaved, so a load change
-hits all of them alike); the tables give medians over the repeats.
+(encoder) and its BEV (dense; TimePillars also gets a warm tanh-bounded h_prev and the motion input of a
+25 m/s, 0.028 rad/scan motion: the gate maps its runtime computes on the host, or the ego map of an export
+without host gates). The host's motion input is timed too ("host ms": `StreamingDetector`'s own call) and
+counted in the frame. Each repeat runs every model once, in turn (interleaved, so a load change hits all of
+them alike); the tables give medians over the repeats.
 
 FLOPs are counted from the ONNX graph (shape inference): Conv / ConvTranspose 2 x MACs, elementwise ops
 one per output element (Relu, Add, Mul, Sigmoid, ...), data movement (Concat, Slice) none. The GEMM
 rate is torch.mm of two 2048 x 2048 fp32 matrices on the same threads, measured in the same run.
 
 ``--profile`` adds onnxruntime's node profile (SessionOptions.enable_profiling) of each model's dense
-graph, grouped into backbone, 1x1 projection, motion compensation (gates: the ego-map arithmetic;
-shifts: the shift-warp data path on h_prev), ConvGRU and head.
+graph, grouped into backbone, 1x1 projection, motion compensation (gates: the nodes that read only the
+motion input, i.e. the gate repeat convs, and with an `ego_map` input the gate arithmetic; shifts: the
+shift-warp data path on h_prev), ConvGRU and head.
 
     .venv/bin/python benchmarks/bench_onnx_frames.py [--presets zod-120m lite-120m] [--models ...]
         [--repeats 7] [--threads 2] [--exports /tmp/tpw/exp] [--profile] [--quick]
@@ -73,11 +76,19 @@ class Graphs:
             rng = np.random.default_rng(0)
             self.dense_feeds["h_prev"] = np.tanh(rng.standard_normal(det.dense.input_shape("h_prev"))).astype(
                 np.float32)
-            from tp_plugin.models.motion import make_ego_map
-
-            assert det.memory_grid is not None
-            self.dense_feeds["ego_map"] = make_ego_map(np.array([MOTION], np.float32), det.memory_grid).numpy()
+            r11, r12, r21, r22, tx, ty = MOTION
+            self.relative = np.array([[r11, r12, 0, tx], [r21, r22, 0, ty], [0, 0, 1, 0], [0, 0, 0, 1]])
+            name, motion = det.motion_input(self.relative)
+            self.dense_feeds[name] = motion
         self.valid = int(mask.sum())
+
+    def run_host(self) -> float:
+        """The host's motion input of the frame (gate maps or ego map), as the runtime computes it; 0 if stateless."""
+        if self.detector.mode != "hidden":
+            return 0.0
+        t0 = time.perf_counter()
+        self.detector.motion_input(self.relative)
+        return time.perf_counter() - t0
 
     def run_encoder(self) -> float:
         t0 = time.perf_counter()
@@ -87,6 +98,44 @@ class Graphs:
     def run_dense(self) -> float:
         t0 = time.perf_counter()
         self.dense.session.run(None, self.dense_feeds)
+        return time.perf_counter() - t0
+
+
+class EgoMapBaseline:
+    """A TimePillars dense.onnx of an earlier export format that takes ``ego_map`` (the gate arithmetic in
+    the graph), fed like `of`'s dense graph: the same bev and h_prev, the runtime's ego map of the motion.
+
+    Its folder's manifest is not read (the runtime refuses older formats); only dense.onnx is loaded, and
+    its host step is the ego map. Encoder time is `of`'s (the same graph and feed).
+    """
+
+    def __init__(self, path: Path, threads: int, of: Graphs) -> None:
+        import onnxruntime as ort
+
+        from tp_plugin.runtime.egomotion import ego_map
+        from tp_plugin.runtime.session import session_options
+
+        self.session = ort.InferenceSession(str(path), session_options(threads), providers=["CPUExecutionProvider"])
+        names = [i.name for i in self.session.get_inputs()]
+        if names != ["bev", "h_prev", "ego_map"]:
+            raise SystemExit(f"--ego-map-baseline {path}: inputs {names}, expected bev, h_prev, ego_map")
+        grid, relative = of.detector.memory_grid, of.relative
+        assert grid is not None
+        self.make = lambda: ego_map(grid, relative, (1, 8, grid.nx, grid.ny))
+        self.feeds = {"bev": of.dense_feeds["bev"], "h_prev": of.dense_feeds["h_prev"], "ego_map": self.make()}
+        self.dense_feeds, self.valid, self.of = self.feeds, of.valid, of
+
+    def run_encoder(self) -> float:
+        return self.of.run_encoder()
+
+    def run_host(self) -> float:
+        t0 = time.perf_counter()
+        self.make()
+        return time.perf_counter() - t0
+
+    def run_dense(self) -> float:
+        t0 = time.perf_counter()
+        self.session.run(None, self.feeds)
         return time.perf_counter() - t0
 
 
@@ -140,8 +189,9 @@ def node_flops(model: Any) -> dict[str, float]:
 def group_nodes(model: Any) -> dict[str, str]:
     """node name -> group, from which graph inputs each node depends on (works before and after ORT fusion).
 
-    bev only: backbone, the last bev-only nodes feeding the recurrent part: projection; ego_map only: motion
-    gates; h_prev without bev: motion shifts; bev and h_prev: ConvGRU up to h_new, the head after it.
+    bev only: backbone, the last bev-only nodes feeding the recurrent part: projection; the motion input
+    (motion_gates or ego_map) only: motion gates; h_prev without bev: motion shifts; bev and h_prev: ConvGRU
+    up to h_new, the head after it.
     Single-pass models: the nodes after the backbone's last Concat are the head.
     """
     g = model.graph
@@ -182,7 +232,7 @@ def group_nodes(model: Any) -> dict[str, str]:
             if d == {"bev"}:
                 mixed = any(node_deps[c.name] != {"bev"} for o in n.output for c in consumers[o])
                 groups[n.name] = "projection" if mixed else "backbone"
-            elif d == {"ego_map"}:
+            elif d in ({"ego_map"}, {"motion_gates"}):
                 groups[n.name] = "motion gates"
             elif "bev" not in d:
                 groups[n.name] = "motion shifts"
@@ -302,6 +352,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--profile", action="store_true", help="node profile of each dense graph, grouped")
     parser.add_argument("--profile-runs", type=int, default=5)
     parser.add_argument("--quick", action="store_true", help="lite-120m only, 3 repeats, 3 profile runs")
+    parser.add_argument("--ego-map-baseline", nargs=2, action="append", default=[], metavar=("PRESET", "DENSE"),
+                        help="also time DENSE, a TimePillars dense.onnx of format 2 (ego_map input), beside "
+                             "timepillars at PRESET (the before of the host gates)")
     args = parser.parse_args(argv)
     if args.quick:
         args.presets, args.repeats, args.profile_runs = ["lite-120m"], 3, 3
@@ -312,7 +365,7 @@ def main(argv: list[str] | None = None) -> int:
 
     load_builtins()
     gemm = [gemm_gflops(args.threads)]
-    graphs: dict[tuple[str, str], Graphs] = {}
+    graphs: dict[tuple[str, str], Graphs | EgoMapBaseline] = {}
     dirs: dict[tuple[str, str], Path] = {}
     for preset in args.presets:
         scan = None
@@ -323,15 +376,23 @@ def main(argv: list[str] | None = None) -> int:
 
                 scan = paper_scan(load_manifest(dirs[model, preset]).runtime.grid)
             graphs[model, preset] = Graphs(dirs[model, preset], args.threads, scan)
-    times: dict[tuple[str, str], dict[str, list[float]]] = {k: {"encoder": [], "dense": []} for k in graphs}
+    for preset, dense_path in args.ego_map_baseline:
+        of = graphs[("timepillars", preset)]
+        assert isinstance(of, Graphs)
+        graphs["timepillars (ego_map graph)", preset] = EgoMapBaseline(Path(dense_path), args.threads, of)
+        dirs["timepillars (ego_map graph)", preset] = Path(dense_path).parent
+    times: dict[tuple[str, str], dict[str, list[float]]] = {k: {"encoder": [], "host": [], "dense": []}
+                                                           for k in graphs}
     for g in graphs.values():  # warm-up
         g.run_encoder()
+        g.run_host()
         g.run_dense()
     for _ in range(args.repeats):
         for k, g in graphs.items():
             times[k]["encoder"].append(g.run_encoder() * 1e3)
+            times[k]["host"].append(g.run_host() * 1e3)
             times[k]["dense"].append(g.run_dense() * 1e3)
-            times[k].setdefault("frame", []).append(times[k]["encoder"][-1] + times[k]["dense"][-1])
+            times[k].setdefault("frame", []).append(sum(times[k][s][-1] for s in ("encoder", "host", "dense")))
     gemm.append(gemm_gflops(args.threads))
     flops = {}
     import onnx
@@ -346,26 +407,33 @@ def main(argv: list[str] | None = None) -> int:
           f"end), onnxruntime {__import__('onnxruntime').__version__} CPUExecutionProvider, {args.threads} "
           f"intra-op threads; medians of {args.repeats} interleaved repeats after a warm-up. fp32 GEMM rate "
           f"(torch.mm 2048^2, {args.threads} threads, before/after): {gemm[0]:.1f} / {gemm[1]:.1f} GFLOP/s.\n")
-    print("| model | preset | valid points | encoder ms | dense ms | frame ms | dense GFLOP | dense GFLOP/s "
-          "| % of GEMM |")
-    print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
+    print("| model | preset | valid points | encoder ms | host ms | dense ms | frame ms | dense GFLOP | "
+          "dense GFLOP/s | % of GEMM |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for k, m in med.items():
         rate = flops[k] / (m["dense"] / 1e3)
-        print(f"| {k[0]} | {k[1]} | {graphs[k].valid:,} | {m['encoder']:.0f} | {m['dense']:.0f} | "
+        print(f"| {k[0]} | {k[1]} | {graphs[k].valid:,} | {m['encoder']:.0f} | {m['host']:.1f} | {m['dense']:.0f} | "
               f"{m['frame']:.0f} | {flops[k]:.1f} | {rate:.1f} | {100 * rate / gemm_rate:.0f}% |")
     print()
-    print("| preset | TP / PP frame | TP / PP dense | TP / PP dense FLOPs | MF / PP frame |")
-    print("|---|---:|---:|---:|---:|")
+    def ratio(a: tuple[str, str], b: tuple[str, str], stage: str) -> str:
+        """median over the repeats of a / b (side by side), or '-' when a row is missing."""
+        if a not in med or b not in med:
+            return "-"
+        return f"{statistics.median(x / y for x, y in zip(times[a][stage], times[b][stage], strict=True)):.2f}x"
+
+    print("| preset | TP / PP frame | TP / PP dense | TP / PP dense FLOPs | MF / PP frame | TP (ego_map graph) / PP "
+          "frame | TP / TP (ego_map graph) dense + host |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
     for preset in args.presets:
         pp, tp, mf = (("pointpillars", preset), ("timepillars", preset), ("mf_pointpillars", preset))
+        old = ("timepillars (ego_map graph)", preset)
         if pp not in med or tp not in med:
             continue
-        # ratios per repeat (side by side), then the median
-        fr = statistics.median(a / b for a, b in zip(times[tp]["frame"], times[pp]["frame"], strict=True))
-        dr = statistics.median(a / b for a, b in zip(times[tp]["dense"], times[pp]["dense"], strict=True))
-        mfr = (f"{statistics.median(a / b for a, b in zip(times[mf]['frame'], times[pp]['frame'], strict=True)):.2f}x"
-               if mf in med else "-")
-        print(f"| {preset} | {fr:.2f}x | {dr:.2f}x | {flops[tp] / flops[pp]:.2f}x | {mfr} |")
+        if old in med:
+            for k in (tp, old):
+                times[k]["dense+host"] = [d + h for d, h in zip(times[k]["dense"], times[k]["host"], strict=True)]
+        print(f"| {preset} | {ratio(tp, pp, 'frame')} | {ratio(tp, pp, 'dense')} | {flops[tp] / flops[pp]:.2f}x | "
+              f"{ratio(mf, pp, 'frame')} | {ratio(old, pp, 'frame')} | {ratio(tp, old, 'dense+host')} |")
     if args.profile:
         for k, d in dirs.items():
             prof = profile_dense(d, graphs[k].dense_feeds, args.threads, args.profile_runs)
@@ -381,9 +449,9 @@ def main(argv: list[str] | None = None) -> int:
                     continue
                 gf = prof["gflop"].get(grp, 0.0)
                 top = ", ".join(f"{op} {v:.0f}" for op, v in list(prof["ops"].get(grp, {}).items())[:4])
-                rate = f"{gf / (t / 1e3):.1f}" if t > 0 else "-"
+                speed = f"{gf / (t / 1e3):.1f}" if t > 0 else "-"
                 print(f"| {grp} | {prof['nodes'].get(grp, 0)} | {gf:.2f} | {t:.1f} | {100 * t / kernel:.0f}% | "
-                      f"{rate} | {top} |")
+                      f"{speed} | {top} |")
     return 0
 
 

@@ -44,7 +44,8 @@ class Timed:
 def use_reference_host_path(det: Any) -> None:
     """Make `det` build its inputs as the runtime did before the host speedups (the `before` rows).
 
-    prepare: frame_points + prepare_points (models.pillars); the ego map: make_ego_map from scratch.
+    prepare: frame_points + prepare_points (models.pillars); the ego map: make_ego_map from scratch (the gate
+    maps of an export that takes them have no earlier host path: the runtime's).
     """
     import numpy as np
 
@@ -64,8 +65,15 @@ def use_reference_host_path(det: Any) -> None:
         out = make_ego_map(reduce_to_2d(relative)[None], det.memory_grid)
         return np.ascontiguousarray(out.numpy(), dtype=np.float32)
 
+    host_motion = det.motion_input
+
+    def motion_input(relative: Any) -> tuple[str, Any]:
+        if det.spec.motion_gates is not None:  # gate maps: no earlier host path to compare with
+            return host_motion(relative)
+        return "ego_map", ego_map(relative)
+
     det.encoder_inputs = encoder_inputs
-    det._ego_map = ego_map
+    det.motion_input = motion_input
 
 
 class Streamed:

@@ -16,6 +16,7 @@ import torch
 from registry import ConfigError
 from tp_plugin.export import export
 from tp_plugin.models.detectors.timepillars_config import variant_config
+from tp_plugin.models.host_gates import gate_maps as host_gate_maps
 from tp_plugin.models.weights import transfer_weights
 from tp_plugin.registries import MODELS, load_builtins
 
@@ -154,9 +155,11 @@ def test_exports_lints_and_matches_torch_on_onnxruntime(tmp_path) -> None:
     rng = np.random.default_rng(0)
     bev = rng.random((1, 16, 128, 128), dtype=np.float32)
     h = rng.standard_normal(tuple(tp.zero_state(1).shape)).astype(np.float32)
-    ego = tp.make_ego_map(moves(1)[:1, 0], 1).numpy()
+    t6 = moves(1)[:1, 0]
+    ego = tp.make_ego_map(t6, 1).numpy()
+    gates = host_gate_maps(result.manifest.runtime.motion_gates, ego[0, :6, 0, 0], ego[0, 6, :, 0], ego[0, 7, 0, :])
     names = [o.name for o in sess.get_outputs()]
-    got = dict(zip(names, sess.run(None, {"bev": bev, "h_prev": h, "ego_map": ego}), strict=True))
+    got = dict(zip(names, sess.run(None, {"bev": bev, "h_prev": h, "motion_gates": gates}), strict=True))
     with torch.no_grad():
         want = tp.dense(torch.from_numpy(bev), torch.from_numpy(h), torch.from_numpy(ego))
     np.testing.assert_allclose(got["cls_logits"], want.head.cls_logits.numpy(), atol=1e-4)

@@ -79,12 +79,12 @@ def spread_weights(model: torch.nn.Module, seed: int = 1) -> torch.nn.Module:
                 if "head" in name and module.out_channels == 4 and module.bias is not None:
                     module.bias.copy_(torch.tensor([1.5, 0.0, 0.0, 0.0]))  # background + 3 classes
         # calibrate the class logits to a spread of about 2 on a typical input
-        from tp_plugin.export.graphs import DenseGraph, example_inputs, is_recurrent
+        from tp_plugin.export.graphs import DenseGraph, example_inputs
 
         cls = next(m for n, m in model.named_modules() if "head" in n and isinstance(m, torch.nn.Conv2d)
                    and m.out_channels == 4)
         _, dense_args = example_inputs(model, seed=seed)
-        logits = DenseGraph(model.dense, is_recurrent(model)).eval()(*dense_args)[0]
+        logits = DenseGraph.of(model).eval()(*dense_args)[0]
         cls.weight.mul_(2.0 / float(logits.std(dim=(0, 2, 3)).mean().clamp(min=1e-6)))
     return model
 

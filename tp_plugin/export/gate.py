@@ -78,8 +78,11 @@ def runtime_spec(model: DetectorModule) -> RuntimeSpec:
     `state`: "none" (single pass), "hidden" (h_new is fed back as h_prev with the next scan's ego
     map) or "window" (TimePillars' `preprocessing` motion: the last `window` clouds, moved into the
     current frame, run through the graphs from a zero state every frame). `input_scans` scans are
-    aggregated into one encoder input (multi-frame models, with a time-lag column).
+    aggregated into one encoder input (multi-frame models, with a time-lag column). `motion_gates`: what
+    the host computes dense.onnx's gate maps from (models whose dense part is a `HostGatedDense`).
     """
+    from tp_plugin.models.protocol import host_gates
+
     stateful = model if is_recurrent(model) else None
     recurrent = stateful is not None
     window = model.state_kind == "window"
@@ -95,6 +98,7 @@ def runtime_spec(model: DetectorModule) -> RuntimeSpec:
         state_shape=[int(n) for n in stateful.zero_state(1).shape] if stateful is not None else None,
         memory_grid=stateful.memory_grid if stateful is not None else None,
         window=int(model.num_scans) if window else None,
+        motion_gates=host_gates(model) if recurrent else None,
     )
 
 

@@ -2,8 +2,11 @@
 
 - ``encoder.onnx`` (GPU/CPU): points (1, N_t, D) float32 + mask (1, N_t) bool -> bev (1, C, L, W).
   It holds the pillarization and the scatter-max (ScatterElements, reduction="max", opset >= 18).
-- ``dense.onnx`` (the DLA part): bev [+ h_prev + ego_map] -> cls_logits, box [+ h_new].
-  The ego transform comes in already broadcast to a map (``ego_map``), so the graph needs no
+- ``dense.onnx`` (the DLA part): bev [+ h_prev + motion_gates or ego_map] -> cls_logits, box [+ h_new].
+  A motion compensation with host gates (TimePillars' `conv` motion, `HostGatedDense`) takes its gate
+  maps (``motion_gates``, computed on the host by tp_plugin.models.host_gates from the manifest's
+  ``runtime.motion_gates``), so the graph holds only the shifts of h_prev; any other recurrent model
+  takes the ego transform already broadcast to a map (``ego_map``). Either way the graph needs no
   Expand or Tile.
 
 Both graphs have static shapes (batch 1), a pinned opset and their weights embedded in the file
@@ -40,7 +43,8 @@ DENSE_FILE = "dense.onnx"
 ENCODER_INPUTS = ("points", "mask")
 ENCODER_OUTPUTS = ("bev",)
 DENSE_INPUTS = ("bev",)
-RECURRENT_INPUTS = ("h_prev", "ego_map")
+STATE_INPUT = "h_prev"
+EGO_INPUT = "ego_map"
 DENSE_OUTPUTS = ("cls_logits", "box")
 RECURRENT_OUTPUTS = ("h_new",)
 
@@ -90,7 +94,8 @@ def example_inputs(model: DetectorModule, seed: int = 0) -> tuple[tuple[torch.Te
     """Random (encoder inputs, dense inputs) with the graphs' static shapes (batch 1), from `seed`.
 
     Points fill the pillar grid's range with a random validity mask; the BEV is non-negative like
-    the encoder's (ReLU, scatter-max) output; h_prev and ego_map come from the model's own helpers.
+    the encoder's (ReLU, scatter-max) output; h_prev and the ego map (or its gate maps) come from the
+    model's own helpers.
     """
     gen = torch.Generator().manual_seed(seed)
     grid, n, d = model.grid, model.n_points, model.point_dims
@@ -109,30 +114,70 @@ def example_inputs(model: DetectorModule, seed: int = 0) -> tuple[tuple[torch.Te
     return (points, mask), dense
 
 
+def recurrent_inputs(model: DetectorModule) -> tuple[str, str]:
+    """The names of a recurrent dense graph's state and motion inputs: h_prev, then motion_gates or ego_map."""
+    from tp_plugin.models.host_gates import GATES_INPUT
+    from tp_plugin.models.protocol import host_gates
+
+    return STATE_INPUT, GATES_INPUT if host_gates(model) is not None else EGO_INPUT
+
+
+def dense_input_names(model: DetectorModule) -> tuple[str, ...]:
+    """dense.onnx's input names, in order."""
+    return DENSE_INPUTS + (recurrent_inputs(model) if is_recurrent(model) else ())
+
+
+def dense_output_names(model: DetectorModule) -> tuple[str, ...]:
+    """dense.onnx's output names, in order."""
+    return DENSE_OUTPUTS + (RECURRENT_OUTPUTS if is_recurrent(model) else ())
+
+
 def recurrent_example_inputs(model: StatefulDetectorModule, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
-    """A random hidden state and the ego map of a random ZOD-like relative transform."""
+    """A random hidden state and the ego map (or its gate maps) of a random ZOD-like relative transform."""
     from tp_plugin.data.transforms import pose_from_xy_yaw
     from tp_plugin.models.motion import EGO_CHANNELS
+    from tp_plugin.models.protocol import HostGatedDense, host_gates
     from tp_plugin.runtime.egomotion import ego_map
 
     h_prev = torch.randn(*model.zero_state(1).shape, generator=gen) * 0.5
     vals = torch.rand(3, generator=gen).double()
     rel = pose_from_xy_yaw(float(3.0 * vals[0]), float(vals[1] - 0.5), float(0.06 * (vals[2] - 0.5)))
     shape = (1, len(EGO_CHANNELS), *h_prev.shape[2:])  # the ego map lives on the state's (memory) grid
-    return h_prev, torch.from_numpy(ego_map(model.memory_grid, rel, shape))
+    ego = torch.from_numpy(ego_map(model.memory_grid, rel, shape))
+    if host_gates(model) is not None:
+        dense = cast(HostGatedDense, model.dense)
+        with torch.no_grad():
+            return h_prev, dense.gate_maps(ego)
+    return h_prev, ego
 
 
 class DenseGraph(nn.Module):
-    """Flat-tensor wrapper of `model.dense` for export: (bev[, h_prev, ego_map]) -> a tuple of maps."""
+    """Flat-tensor wrapper of `model.dense` for export: (bev[, h_prev, motion_gates or ego_map]) -> maps.
 
-    def __init__(self, dense: nn.Module, recurrent: bool) -> None:
+    `gated`: the dense part takes its motion's gate maps (`HostGatedDense.forward_gated`).
+    """
+
+    def __init__(self, dense: nn.Module, recurrent: bool, gated: bool = False) -> None:
         super().__init__()
         self.dense = dense
         self.recurrent = recurrent
+        self.gated = gated
+
+    @classmethod
+    def of(cls, model: DetectorModule) -> DenseGraph:
+        """The export wrapper of `model`'s dense part, gated where the model has host gates."""
+        from tp_plugin.models.protocol import host_gates
+
+        return cls(model.dense, is_recurrent(model), host_gates(model) is not None)
 
     def forward(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
         if self.recurrent:
-            head, h_new = self.dense(*inputs)
+            if self.gated:
+                from tp_plugin.models.protocol import HostGatedDense
+
+                head, h_new = cast(HostGatedDense, self.dense).forward_gated(*inputs)
+            else:
+                head, h_new = self.dense(*inputs)
             return head.cls_logits, head.box, h_new
         head = self.dense(*inputs)
         return head.cls_logits, head.box
@@ -277,10 +322,8 @@ def export_graphs(model: DetectorModule, folder: str | Path, opset: int = OPSET,
         enc_args, dense_args = example_inputs(model, seed)
         encoder = export_graph(model.encoder, enc_args, folder / ENCODER_FILE, ENCODER_INPUTS, ENCODER_OUTPUTS,
                                opset)
-        recurrent = is_recurrent(model)
-        dense = export_graph(DenseGraph(model.dense, recurrent), dense_args, folder / DENSE_FILE,
-                             DENSE_INPUTS + (RECURRENT_INPUTS if recurrent else ()),
-                             DENSE_OUTPUTS + (RECURRENT_OUTPUTS if recurrent else ()), opset)
+        dense = export_graph(DenseGraph.of(model), dense_args, folder / DENSE_FILE, dense_input_names(model),
+                             dense_output_names(model), opset)
     finally:
         model.train(was_training)
     return {ENCODER_FILE: encoder, DENSE_FILE: dense}

@@ -7,8 +7,10 @@ the contract between `tp export` and every reader (`StreamingDetector`, `tp run`
 the file carries a ``checksum`` of its own, the sha256 of its canonical JSON without that key, so an
 edit of the manifest is caught at load just as an edit of a graph is caught by its sha256.
 
-Folders exported before the checksum (``format_version`` 1) are refused with a message to export
-again: their runtime section was never validated, and a re-export is one command.
+Folders of an older format are refused with a message to export again (a re-export is one command):
+``format_version`` 1 (before the checksum: its runtime section was never validated) and 2 (before the
+host gates: TimePillars' dense.onnx computed its motion gates from ``ego_map`` itself; from 3 it takes
+``motion_gates``, computed by the runtime from ``runtime.motion_gates``).
 """
 
 from __future__ import annotations
@@ -35,11 +37,17 @@ from pydantic import (
 )
 
 from tp_plugin.data.types import BevGrid
+from tp_plugin.models.host_gates import HostGates
 
 MANIFEST_NAME = "manifest.json"
 FORMAT: Final = "tp-plugin-export"
-FORMAT_VERSION: Final = 2
-"""2: the manifest carries its own checksum and is validated as `ExportManifest` (1: neither)."""
+FORMAT_VERSION: Final = 3
+"""3: a recurrent dense.onnx with the `conv` motion takes its gate maps (``motion_gates``) from the host,
+described by ``runtime.motion_gates``; 2: it took ``ego_map``; 1: the manifest had no checksum."""
+OLDER_FORMATS: Final = {
+    1: "exported before manifests carried a checksum",
+    2: "exported before TimePillars' motion gates moved to the host",
+}
 GRAPH_FILES = ("encoder.onnx", "dense.onnx")
 RANGES_FILE = "dense.ranges.json"
 """INT8 exports only: the per-tensor dynamic ranges of dense.onnx (tensor name -> absolute range)."""
@@ -213,6 +221,8 @@ class RuntimeSpec(_Strict):
     state_shape: list[PositiveInt] | None = None
     memory_grid: Grid | None = None
     window: PositiveInt | None = None
+    motion_gates: HostGates | None = None
+    """Present when dense.onnx takes ``motion_gates``: what the host computes them from (host_gates.py)."""
 
     @model_validator(mode="after")
     def _state_fields(self) -> RuntimeSpec:
@@ -223,20 +233,22 @@ class RuntimeSpec(_Strict):
             raise ValueError(f"state {self.state!r} needs state_shape and memory_grid exactly when recurrent")
         if (self.window is not None) != (self.state == "window"):
             raise ValueError(f"state {self.state!r}: window is given exactly for state 'window'")
+        if self.motion_gates is not None and not self.recurrent:
+            raise ValueError(f"state {self.state!r}: motion_gates belong to recurrent models only")
         return self
 
     @model_serializer(mode="wrap")
     def _drop_absent(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
         data: dict[str, Any] = handler(self)
         return {k: v for k, v in data.items()
-                if not (v is None and k in ("state_shape", "memory_grid", "window"))}
+                if not (v is None and k in ("state_shape", "memory_grid", "window", "motion_gates"))}
 
 
 class ExportManifest(_Strict):
     """manifest.json of an export directory (docs/export.md lists the keys); `to_json` adds the checksum."""
 
     format: Literal["tp-plugin-export"] = FORMAT
-    format_version: Literal[2] = FORMAT_VERSION
+    format_version: Literal[3] = FORMAT_VERSION
     model: str
     preset: str | None
     config: dict[str, Any] | None
@@ -302,9 +314,9 @@ class ExportManifest(_Strict):
         if not isinstance(data, dict) or data.get("format") != FORMAT:
             raise ManifestError(f"{where}: not a {FORMAT} manifest")
         version = data.get("format_version")
-        if version == 1:
-            raise ManifestError(f"{where}: format_version 1 (exported before manifests carried a checksum) is "
-                                f"no longer read; export the model again with `tp export`")
+        if isinstance(version, int) and version in OLDER_FORMATS:
+            raise ManifestError(f"{where}: format_version {version} ({OLDER_FORMATS[version]}) is no longer read; "
+                                f"export the model again with `tp export`")
         if version != FORMAT_VERSION:
             raise ManifestError(f"{where}: format_version {version!r} is not supported "
                                 f"(this tp-plugin reads {FORMAT_VERSION})")

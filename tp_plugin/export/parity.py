@@ -2,7 +2,7 @@
 
 Two checks, both on inputs the export never saw:
 - random: fresh random encoder inputs (points over the grid, random mask) and dense inputs
-  (non-negative BEV, random hidden state, the ego map of a random ZOD-like motion);
+  (non-negative BEV, random hidden state, the ego map of a random ZOD-like motion, or its gate maps);
 - sequence: a stream of scans through the real runtime (`StreamingDetector.infer`), with torch
   carrying its own hidden state next to onnxruntime's for every step.
 Each output is compared as max |ort - torch| / scale with scale = max |torch| (the output's own
@@ -22,7 +22,7 @@ import torch
 
 from tp_plugin.data.types import Scan
 
-from .graphs import DENSE_INPUTS, DENSE_OUTPUTS, RECURRENT_INPUTS, RECURRENT_OUTPUTS, DenseGraph, is_recurrent
+from .graphs import DenseGraph, dense_input_names, dense_output_names
 
 if TYPE_CHECKING:
     from tp_plugin.models.protocol import DetectorModule
@@ -80,7 +80,7 @@ def compare(case: str, name: str, reference: np.ndarray, got: np.ndarray) -> Par
 
 
 def _torch_dense(model: DetectorModule, feeds: Sequence[np.ndarray]) -> tuple[np.ndarray, ...]:
-    graph = DenseGraph(model.dense, is_recurrent(model)).eval()
+    graph = DenseGraph.of(model).eval()
     with torch.no_grad():
         return tuple(t.numpy() for t in graph(*(torch.from_numpy(np.asarray(f)) for f in feeds)))
 
@@ -98,8 +98,7 @@ def random_checks(model: DetectorModule, folder: Path, seed: int, threads: int |
     with torch.no_grad():
         bev = model.encoder(points, mask).numpy()
     checks = [compare("random encoder", "bev", bev, enc.run(points=points.numpy(), mask=mask.numpy())["bev"])]
-    names = DENSE_INPUTS + (RECURRENT_INPUTS if is_recurrent(model) else ())
-    outs = DENSE_OUTPUTS + (RECURRENT_OUTPUTS if is_recurrent(model) else ())
+    names, outs = dense_input_names(model), dense_output_names(model)
     feeds = [a.numpy() for a in dense_args]
     got = dense.run(**dict(zip(names, feeds, strict=True)))
     checks += [compare("random dense", n, ref, got[n]) for n, ref in zip(outs, _torch_dense(model, feeds),

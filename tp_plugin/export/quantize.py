@@ -254,10 +254,18 @@ def module_tensors(model: Any, modules: Sequence[str], root: str = "dense") -> s
     constants = {init.name for init in model.graph.initializer}
     prefixes = tuple(f"{root}.{m}" for m in modules)
     out: set[str] = set()
+    unscoped = []
     for node in model.graph.node:
         scopes = next((p.value for p in node.metadata_props if p.key == "pkg.torch.onnx.name_scopes"), "")
         if any(f"'{p}'" in scopes or f"'{p}." in scopes for p in prefixes):
             out |= {t for t in (*node.input, *node.output) if t and t not in constants}
+        elif not scopes:
+            unscoped.append(node)
+    # a node the exporter left without a module (e.g. the Split of TimePillars' motion_gates input) whose every
+    # output is a tensor of the modules belongs to them, and so do its inputs
+    for node in unscoped:
+        if node.output and all(o in out for o in node.output):
+            out |= {t for t in node.input if t and t not in constants}
     return out
 
 

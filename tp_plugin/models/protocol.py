@@ -39,6 +39,7 @@ from torch import nn
 from tp_plugin.data.types import BevGrid, Frame
 
 from .head import HeadOutput
+from .host_gates import HostGates
 
 if TYPE_CHECKING:
     from registry import Entry
@@ -120,6 +121,29 @@ class RecurrentDetector(Detector, Protocol):
     def memory_grid(self) -> BevGrid: ...
 
     def make_ego_map(self, transform6: torch.Tensor | np.ndarray | None, batch: int) -> torch.Tensor: ...
+
+
+@runtime_checkable
+class HostGatedDense(Protocol):
+    """A recurrent dense part whose motion compensation can take gate maps computed on the host.
+
+    ``host_gates()`` is the record the host computes them from (tp_plugin.models.host_gates), or None
+    where the motion needs the ego map itself; ``forward_gated(bev, h_prev, gates)`` is what dense.onnx
+    then computes, and ``gate_maps(ego_map)`` its torch reference. TimePillarsDense is one; a plugin's
+    dense part that is not keeps the ``ego_map`` input.
+    """
+
+    def host_gates(self) -> HostGates | None: ...
+
+    def gate_maps(self, ego_map: torch.Tensor) -> torch.Tensor: ...
+
+    def forward_gated(self, bev: torch.Tensor, h_prev: torch.Tensor, gates: torch.Tensor) -> Any: ...
+
+
+def host_gates(model: Any) -> HostGates | None:
+    """The host-gate record of a recurrent model's dense part (`HostGatedDense`), or None (it takes the ego map)."""
+    dense = getattr(model, "dense", None)
+    return dense.host_gates() if isinstance(dense, HostGatedDense) else None
 
 
 class DetectorModule(Detector, Protocol):

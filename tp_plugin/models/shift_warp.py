@@ -22,6 +22,11 @@ What this module does (all Conv 1x1 / depthwise, Relu, Mul, Add, Concat; kernels
    ``sum_k gate_k . shift_k(h)``: one-hot depthwise conv candidates, gates repeated over channels by
    a fixed 1x1 conv (so Mul has equal shapes, no broadcast), a fixed grouped 1x1 conv sums the taps.
 
+The module has two halves: ``gate_maps(ego_map)`` (steps 1-2 and the gate arithmetic of 3) and
+``shifts(h, gates)`` (`GatedShifts`: the shifts, repeats, Mul and sums on h). An exported model computes
+the first on the host (tp_plugin.models.host_gates, from `host_gates()`) and feeds the gate maps to
+dense.onnx, which holds only the second.
+
 The displacement starts at (almost) zero, i.e. no warp, and is learned (in the model, with the
 auxiliary occupancy task of tp_plugin.models.occupancy), or starts from the exact geometry with
 `set_analytic(cell_size)` (what the timepillars presets do). In eager PyTorch the shifts and gates
@@ -41,6 +46,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .host_gates import HostGates
 from .shift_plan import (  # noqa: F401  (re-exported)
     BOX_RAMP,
     COARSE_HIGH,
@@ -197,6 +203,35 @@ class ShiftStage(nn.Module):
         return out
 
 
+class GatedShifts(nn.Module):
+    """The warp's data path: h (B, C, H, W) and the gates of every stage (x stages, then y) -> h moved.
+
+    `gates` (B, sum(taps), H, W) holds each stage's K gate maps in stage order: what `ShiftWarp.gate_maps`
+    computes in torch and `tp_plugin.models.host_gates.gate_maps` on the host, where an exported model
+    gets them (dense.onnx's ``motion_gates`` input).
+    """
+
+    def __init__(self, channels: int, plan: tuple[tuple[int, int], ...], chunk_channels: int | None = None) -> None:
+        super().__init__()
+        self.stages = nn.ModuleDict({
+            axis: nn.ModuleList([ShiftStage(channels, axis, s, r, chunk_channels) for s, r in plan])
+            for axis in ("x", "y")
+        })
+        self.taps = [2 * r + 1 for _, r in plan] * 2
+
+    def ordered(self) -> list[ShiftStage]:
+        """The stages in the order of the gate maps: x, then y."""
+        return [cast(ShiftStage, s) for axis in ("x", "y") for s in cast(Sequence[ShiftStage], self.stages[axis])]
+
+    def forward(self, h: torch.Tensor, gates: torch.Tensor) -> torch.Tensor:
+        if gates.shape != (h.shape[0], sum(self.taps), *h.shape[2:]):
+            raise ValueError(f"motion gates must have shape {(h.shape[0], sum(self.taps), *h.shape[2:])} (taps "
+                             f"{self.taps} of the x then y stages), got {tuple(gates.shape)}")
+        for stage, g in zip(self.ordered(), torch.split(gates, self.taps, dim=1), strict=True):
+            h = stage(h, g)
+        return h
+
+
 def feature_pairs(motion_channels: int, ego_channels: int) -> list[tuple[int, int]]:
     """(i, j) of the products: motion x motion (i <= j), then motion x coordinate."""
     m = motion_channels
@@ -208,7 +243,9 @@ class ShiftWarp(nn.Module):
 
     The first `motion_channels` ego-map channels describe the motion (zero for no motion), the rest
     are cell coordinates. The displacement is linear, without bias, in [motion, motion x motion,
-    motion x coordinates], so no motion means no warp whatever the weights.
+    motion x coordinates], so no motion means no warp whatever the weights. Two halves:
+    ``gate_maps(ego_map)`` (the displacement and the gate arithmetic; computed on the host for an
+    exported model, `host_gates`) and ``shifts(h, gates)`` (`GatedShifts`, the data path on h).
     """
 
     select_kernel: torch.Tensor  # a buffer, registered in __init__
@@ -234,14 +271,16 @@ class ShiftWarp(nn.Module):
         self.displacement = nn.ModuleDict(displacement)
         for conv in displacement.values():  # ~no warp at start; not exactly 0 so ReLU kinks pass gradient
             nn.init.normal_(conv.weight, std=1e-3)
-        self.stages = nn.ModuleDict({
-            axis: nn.ModuleList([ShiftStage(channels, axis, s, r, chunk_channels) for s, r in self.plan])
-            for axis in ("x", "y")
-        })
+        self.shifts = GatedShifts(channels, self.plan, chunk_channels)
 
     @property
     def reach_cells(self) -> int:
         return axis_reach(self.plan)
+
+    @property
+    def gate_channels(self) -> int:
+        """Channels of the gate maps (every tap of every stage of both axes)."""
+        return sum(self.shifts.taps)
 
     def features(self, ego_map: torch.Tensor) -> torch.Tensor:
         """[motion, motion_i * motion_j (i <= j), motion_i * coordinate_k]: (B, num_features, H, W)."""
@@ -261,30 +300,52 @@ class ShiftWarp(nn.Module):
         f = self.features(ego_map)
         return self.displacement["x"](f), self.displacement["y"](f)
 
-    def forward(self, h: torch.Tensor, ego_map: torch.Tensor) -> torch.Tensor:
+    def check_ego_map(self, ego_map: torch.Tensor, h: torch.Tensor) -> None:
         if h.dim() != 4 or h.shape[1] != self.channels:
             raise ValueError(f"state must have shape (B, {self.channels}, H, W), got {tuple(h.shape)}")
         if ego_map.shape != (h.shape[0], self.ego_channels, *h.shape[2:]):
             raise ValueError(f"ego_map must have shape {(h.shape[0], self.ego_channels, *h.shape[2:])}, "
                              f"got {tuple(ego_map.shape)}")
-        for axis, d in zip(("x", "y"), self.displacements(ego_map), strict=True):
-            h = self.warp_axis(h, d, axis)
+
+    def forward(self, h: torch.Tensor, ego_map: torch.Tensor) -> torch.Tensor:
+        self.check_ego_map(ego_map, h)
+        for stage, gates in zip(self.shifts.ordered(), self.stage_gates(ego_map), strict=True):
+            h = stage(h, gates)  # what self.shifts(h, self.gate_maps(ego_map)) computes, without a Concat + Split
         return h
 
-    def warp_axis(self, h: torch.Tensor, d: torch.Tensor, axis: str) -> torch.Tensor:
-        """Move h along one axis by the offsets d: coarse box-gated stages, then the fine tent stage."""
+    def stage_gates(self, ego_map: torch.Tensor) -> list[torch.Tensor]:
+        """The gates (B, K, H, W) of every stage, x stages then y."""
+        gates = []
+        for axis, d in zip(("x", "y"), self.displacements(ego_map), strict=True):
+            gates += self.axis_gates(d, axis)
+        return gates
+
+    def gate_maps(self, ego_map: torch.Tensor) -> torch.Tensor:
+        """The gates (B, gate_channels, H, W) of every stage, x stages then y: `GatedShifts`' second input."""
+        return torch.cat(self.stage_gates(ego_map), dim=1)
+
+    def axis_gates(self, d: torch.Tensor, axis: str) -> list[torch.Tensor]:
+        """The gates of one axis' stages from its offsets d: coarse box gates, then the fine tent gates."""
         rest = clamp_map(d, float(self.reach_cells))
-        stages = cast(Sequence[ShiftStage], self.stages[axis])  # the ModuleList of ShiftStages built in __init__
+        gates = []
+        stages = cast(Sequence[ShiftStage], self.shifts.stages[axis])
         for stage in stages:
             reach = float(stage.radius * stage.step)
             if stage.step == 1:
-                h = stage(h, tent_gates(clamp_map(rest, reach), stage.offsets))
+                gates.append(tent_gates(clamp_map(rest, reach), stage.offsets))
             else:
-                gates = box_gates(clamp_map(rest, reach), stage.offsets, COARSE_LOW * stage.step / 4,
-                                  COARSE_HIGH * stage.step / 4)
-                h = stage(h, gates)
-                rest = remove_offset(rest, gates, stage.offsets)
-        return h
+                gates.append(box_gates(clamp_map(rest, reach), stage.offsets, COARSE_LOW * stage.step / 4,
+                                       COARSE_HIGH * stage.step / 4))
+                rest = remove_offset(rest, gates[-1], stage.offsets)
+        return gates
+
+    def host_gates(self) -> HostGates:
+        """What the host needs to compute `gate_maps` without torch (the export manifest's record)."""
+        weights = {axis: [float(v) for v in cast(nn.Conv2d, self.displacement[axis]).weight.detach().flatten()]
+                   for axis in ("x", "y")}
+        return HostGates(motion_channels=self.motion_channels, pairs=[list(p) for p in self.pairs],
+                         stages=[list(p) for p in self.plan], box_ramp=BOX_RAMP, coarse_low=COARSE_LOW,
+                         coarse_high=COARSE_HIGH, displacement_x=weights["x"], displacement_y=weights["y"])
 
     @torch.no_grad()
     def set_analytic(self, cell_size: float, translation_scale: float, yaw_scale: float,

@@ -1,9 +1,9 @@
 """Streaming inference of an exported model on onnxruntime: `StreamingDetector(DIR).step(scan) -> Boxes`.
 
 Submodules: detector (StreamingDetector, StepInfo), breaks (BreakPolicy, sequence_break),
-session (GraphSession: one graph on onnxruntime), egomotion (the ego map fed to dense.onnx),
-stream (`tp run` as a library: `run_stream(detector, items)` -> FrameResult per scan with the support of
-its boxes, RunSummary).
+session (GraphSession: one graph on onnxruntime), egomotion (the motion input fed to dense.onnx: the
+gate maps or the ego map), stream (`tp run` as a library: `run_stream(detector, items)` -> FrameResult
+per scan with the support of its boxes, RunSummary).
 """
 
 from __future__ import annotations

@@ -7,8 +7,9 @@ NMS the head maps. The state depends on the model (the manifest's ``runtime.stat
 
 - ``none``: single-pass models; only the past-scan window of multi-frame models is kept.
 - ``hidden``: TimePillars. The relative transform T(t-1 -> t) = inv(T_t) @ T_(t-1) is computed
-  from the two poses and broadcast to the ego map; dense.onnx gets the carried h_prev (zeros after
-  a reset) and returns h_new, which is kept for the next scan.
+  from the two poses and turned into the motion input: the gate maps of the shift warp
+  (``motion_gates``, from the manifest's ``runtime.motion_gates``) or the ego map; dense.onnx gets
+  the carried h_prev (zeros after a reset) and returns h_new, which is kept for the next scan.
 - ``window``: TimePillars with `preprocessing` motion. The prepared clouds of the last scans are
   kept, moved into the current frame by the 2-D transform, and the graphs run over the window
   (oldest first) from a zero state, with identity ego maps, as `TimePillars.step` does.
@@ -137,18 +138,24 @@ class StreamingDetector:
         points, mask = prepare_points(cloud, self.grid, self.n_points, self.point_dims, training=False)
         return points[None], mask[None]
 
-    def _ego_map(self, relative: np.ndarray) -> np.ndarray:
-        from tp_plugin.runtime.egomotion import ego_map
+    def motion_input(self, relative: np.ndarray) -> tuple[str, np.ndarray]:
+        """dense.onnx's motion input for T(t-1 -> t): the gate maps (``motion_gates``) or the ego map."""
+        from tp_plugin.models.host_gates import GATES_INPUT
+        from tp_plugin.runtime.egomotion import ego_map, motion_gates
 
         assert self.memory_grid is not None
-        return ego_map(self.memory_grid, relative, self.dense.input_shape("ego_map"))
+        if self.spec.motion_gates is not None:
+            return GATES_INPUT, motion_gates(self.spec.motion_gates, self.memory_grid, relative,
+                                             self.dense.input_shape(GATES_INPUT))
+        return "ego_map", ego_map(self.memory_grid, relative, self.dense.input_shape("ego_map"))
 
     def _dense(self, bev: np.ndarray, h_prev: np.ndarray | None, relative: np.ndarray) -> dict[str, np.ndarray]:
         if self.mode == "none":
             return {"bev": bev, **self.dense.run(bev=bev)}
         if h_prev is None:
             h_prev = np.zeros(self.dense.input_shape("h_prev"), dtype=np.float32)
-        feeds = {"bev": bev, "h_prev": h_prev, "ego_map": self._ego_map(relative)}
+        name, motion = self.motion_input(relative)
+        feeds = {"bev": bev, "h_prev": h_prev, name: motion}
         return {**feeds, **self.dense.run(**feeds)}
 
     def infer(self, scan: Scan, force_reset: str | None = None) -> dict[str, np.ndarray]:

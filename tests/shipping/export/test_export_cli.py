@@ -71,6 +71,10 @@ def test_gate_refuses_grid_sample_motion_with_exit_1_unless_gpu_fallback(tmp_pat
     assert manifest["config"]["motion"]["type"] == "interpolation"
     assert any(f["op_type"] == "GridSample" for f in manifest["lint"]["findings"])  # recorded, not hidden
     assert manifest["lint"]["summary"]["placement"]["gpu"] >= 1
+    # a recurrent model without host gates keeps the ego map as its motion input, and the runtime feeds it
+    assert [t["name"] for t in manifest["graphs"]["dense.onnx"]["inputs"]] == ["bev", "h_prev", "ego_map"]
+    assert "motion_gates" not in manifest["runtime"]
+    assert main(["run", str(out), "--data", "synthetic", "--frames", "2", "--threads", "1"]) == 0
 
 
 def _config_file(tmp_path: Path, cfg: object, name: str = "cfg.json") -> str:

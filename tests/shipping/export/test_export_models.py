@@ -54,7 +54,15 @@ def test_export_contract(builtin_model, exported):
     assert [v.name for v in enc.graph.output] == ["bev"]
     ins = [v.name for v in dense.graph.input]
     outs = [v.name for v in dense.graph.output]
-    assert ins == (["bev", "h_prev", "ego_map"] if recurrent else ["bev"])
+    assert ins == (["bev", "h_prev", "motion_gates"] if recurrent else ["bev"])  # the tiny presets' conv motion
+    if recurrent:  # the gate maps come from the host: the graph keeps only the shifts of h_prev
+        mem, spec = model.memory_grid, model.dense.motion.host_gates()
+        assert manifest["runtime"]["motion_gates"] == spec.to_json()
+        gate_dims = [d.dim_value for d in dense.graph.input[2].type.tensor_type.shape.dim]
+        assert gate_dims == [1, spec.channels, mem.nx, mem.ny]
+        motion_ops = {n.op_type for n in dense.graph.node for p in n.metadata_props
+                      if p.key == "pkg.torch.onnx.name_scopes" and "'dense.motion" in p.value}
+        assert motion_ops == {"Conv", "Mul"}  # one-hot shifts, gate repeats, sums: no gate arithmetic (Relu, Add)
     assert outs == (["cls_logits", "box", "h_new"] if recurrent else ["cls_logits", "box"])
     dims = {v.name: [d.dim_value for d in v.type.tensor_type.shape.dim] for v in dense.graph.output}
     head = grid.downsampled(2)

@@ -72,13 +72,25 @@ def v1(m: dict[str, Any]) -> None:
     del m["checksum"]
 
 
+def v2(m: dict[str, Any]) -> None:
+    """What a TimePillars folder exported before the host gates looks like (dense.onnx took ego_map)."""
+    m["format_version"] = 2
+    del m["runtime"]["motion_gates"]
+    inputs = m["graphs"]["dense.onnx"]["inputs"]
+    inputs[2] = {**inputs[2], "name": "ego_map", "shape": [*inputs[2]["shape"][:1], 8, *inputs[2]["shape"][2:]]}
+
+
+def gates(**values: Any) -> Tamper:
+    return lambda m: m["runtime"]["motion_gates"].update(values)
+
+
 # --- the written file ------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("name", ["pointpillars", "timepillars"])
 def test_manifest_round_trips(name, exported, tmp_path):
     model, folder = exported(name)
     on_disk = json.loads((folder / "manifest.json").read_text())
-    assert set(on_disk) == DOCUMENTED_KEYS and on_disk["format_version"] == FORMAT_VERSION == 2
+    assert set(on_disk) == DOCUMENTED_KEYS and on_disk["format_version"] == FORMAT_VERSION == 3
     assert on_disk["checksum"] == canonical_sha256(on_disk)
     manifest = load_manifest(folder)
     assert isinstance(manifest, ExportManifest) and manifest.to_json() == on_disk == read_manifest(folder)
@@ -91,10 +103,12 @@ def test_manifest_round_trips(name, exported, tmp_path):
     assert manifest.runtime.grid == model.grid and manifest.runtime.head_grid == model.head_grid
     spec = on_disk["runtime"]
     if name == "pointpillars":  # keys of a stateful model are not written for a single-pass one
-        assert manifest.runtime.memory_grid is None and not {"state_shape", "memory_grid", "window"} & set(spec)
+        assert manifest.runtime.memory_grid is None
+        assert not {"state_shape", "memory_grid", "window", "motion_gates"} & set(spec)
     else:
         assert manifest.runtime.memory_grid == model.memory_grid and spec["state"] == "hidden"
         assert spec["state_shape"] == list(model.zero_state(1).shape) and "window" not in spec
+        assert manifest.runtime.motion_gates == model.dense.motion.host_gates()  # the conv motion's record
 
 
 def test_every_written_key_is_documented():
@@ -150,9 +164,15 @@ def test_streaming_detector_takes_its_grids_from_the_model(exported):
         (lambda m: m.update(weights="timepillars-lite-120m-synth-v1"), False, "the manifest was edited after export"),
         (lambda m: m["lint"].update(verdict="fail"), False, "the manifest was edited after export"),
         (lambda m: m.update(format="onnx"), False, "not a tp-plugin-export manifest"),
-        (lambda m: m.update(format_version=3), True, "format_version 3 is not supported (this tp-plugin reads 2)"),
+        (lambda m: m.update(format_version=4), True, "format_version 4 is not supported (this tp-plugin reads 3)"),
         (v1, False, "format_version 1 (exported before manifests carried a checksum) is no longer read; "
                     "export the model again with `tp export`"),
+        (v2, True, "format_version 2 (exported before TimePillars' motion gates moved to the host) is no longer "
+                   "read; export the model again with `tp export`"),
+        (gates(displacement_x=[0.0]), True, "runtime.motion_gates: displacement_x has 1 weights, "
+                                            "the features are 39"),
+        (gates(stages=[[1, 3], [4, 1]]), True, "the last with step 1"),
+        (gates(box_ramp=0.0), True, "runtime.motion_gates.box_ramp: Input should be greater than 0"),
     ],
 )
 def test_a_wrong_manifest_is_refused_in_one_line(tamper, resign, message, exported, tmp_path):

@@ -34,6 +34,7 @@ from tp_plugin.registries import BACKBONES, ENCODERS, HEADS, MEMORY, MODELS, MOT
 from ..backbone import PointPillarsBackbone
 from ..encoder import PillarFeatureEncoder
 from ..head import AnchorFreeHead, HeadOutput
+from ..host_gates import HostGates
 from ..inputs import scan_points
 from ..memory import ConvGRU
 from ..motion import (
@@ -48,6 +49,7 @@ from ..motion import (
 from ..occupancy import AuxOccupancyHead, aux_occupancy_loss, previous_occupancy_target
 from ..pillars import SubsampleMode, collate, prepare_points
 from ..protocol import SequenceBatch, StateKind, TrainOutput
+from ..shift_warp import ShiftWarp
 from .common import PillarGeometry, check_encoder_backbone
 from .timepillars_config import PRESETS, TimePillarsConfig, memory_grid_for, variant_config
 
@@ -143,6 +145,29 @@ class TimePillarsDense(nn.Module):
     def forward(self, bev: torch.Tensor, h_prev: torch.Tensor | None, ego_map: torch.Tensor) -> DenseOutput:
         pre = self.features(bev)
         hidden, _ = self.recur(pre.x, h_prev, ego_map)
+        return DenseOutput(self.decode(hidden, pre.skip), hidden)
+
+    # -- the exported form of the `conv` motion: its gate maps come from the host ------------------
+    def host_gates(self) -> HostGates | None:
+        """The record the host computes the motion's gate maps from (`conv` motion), else None (the
+        dense graph then takes the ego map)."""
+        return self.motion.host_gates() if isinstance(self.motion, ShiftWarp) else None
+
+    def gate_maps(self, ego_map: torch.Tensor) -> torch.Tensor:
+        """The `conv` motion's gate maps for an ego map: `forward_gated`'s third input."""
+        if not isinstance(self.motion, ShiftWarp):
+            raise ValueError(f"{type(self.motion).__name__} has no gate maps (only the `conv` motion has)")
+        return self.motion.gate_maps(ego_map)
+
+    def forward_gated(self, bev: torch.Tensor, h_prev: torch.Tensor, gates: torch.Tensor) -> DenseOutput:
+        """`forward` with the motion's gate maps in place of the ego map: what dense.onnx computes.
+
+        The same numbers as ``forward(bev, h_prev, ego_map)`` for ``gates = gate_maps(ego_map)``.
+        """
+        if not isinstance(self.motion, ShiftWarp):
+            raise ValueError(f"{type(self.motion).__name__} takes the ego map, not gate maps")
+        pre = self.features(bev)
+        hidden = self.memory(pre.x, self.motion.shifts(h_prev, gates))
         return DenseOutput(self.decode(hidden, pre.skip), hidden)
 
 

@@ -139,6 +139,16 @@ class EgoMapBaseline:
         return time.perf_counter() - t0
 
 
+def block_pair(a: Graphs | EgoMapBaseline, b: Graphs | EgoMapBaseline, blocks: int) -> tuple[list[float], list[float]]:
+    """Host + dense of a and b, each a median of 5 back-to-back runs per block, alternating which goes first."""
+    out: tuple[list[float], list[float]] = ([], [])
+    for block in range(blocks):
+        order = ((0, a), (1, b)) if block % 2 else ((1, b), (0, a))
+        for i, g in order:
+            out[i].append(statistics.median(g.run_host() + g.run_dense() for _ in range(5)) * 1e3)
+    return out
+
+
 def paper_scan(grid: Any) -> Any:
     from tp_plugin.runtime.sources import synthetic_sequence
 
@@ -355,6 +365,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ego-map-baseline", nargs=2, action="append", default=[], metavar=("PRESET", "DENSE"),
                         help="also time DENSE, a TimePillars dense.onnx of format 2 (ego_map input), beside "
                              "timepillars at PRESET (the before of the host gates)")
+    parser.add_argument("--ab-blocks", type=int, default=20,
+                        help="blocks of the back-to-back comparison with each --ego-map-baseline")
     args = parser.parse_args(argv)
     if args.quick:
         args.presets, args.repeats, args.profile_runs = ["lite-120m"], 3, 3
@@ -434,6 +446,12 @@ def main(argv: list[str] | None = None) -> int:
                 times[k]["dense+host"] = [d + h for d, h in zip(times[k]["dense"], times[k]["host"], strict=True)]
         print(f"| {preset} | {ratio(tp, pp, 'frame')} | {ratio(tp, pp, 'dense')} | {flops[tp] / flops[pp]:.2f}x | "
               f"{ratio(mf, pp, 'frame')} | {ratio(old, pp, 'frame')} | {ratio(tp, old, 'dense+host')} |")
+    for preset, _ in args.ego_map_baseline:
+        new, old = ("timepillars", preset), ("timepillars (ego_map graph)", preset)
+        a, b = block_pair(graphs[new], graphs[old], args.ab_blocks)
+        print(f"\n{preset}, host + dense back to back (blocks of 5 runs, the two graphs alternating, "
+              f"{args.ab_blocks} blocks each): gate maps from the host {statistics.median(a):.1f} ms, ego_map graph "
+              f"{statistics.median(b):.1f} ms, ratio {statistics.median(x / y for x, y in zip(a, b, strict=True)):.3f}")
     if args.profile:
         for k, d in dirs.items():
             prof = profile_dense(d, graphs[k].dense_feeds, args.threads, args.profile_runs)

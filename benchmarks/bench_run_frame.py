@@ -10,7 +10,8 @@ the post-processing (timed by wrapping the two functions of tp_plugin.postproces
 frames after the first (warm-up). Each score threshold runs in turn, all drives/models interleaved per frame.
 
     .venv/bin/python benchmarks/bench_run_frame.py EXPORT_DIR [EXPORT_DIR ...] --scans FOLDER
-        [--threads 2] [--score-thresholds 0.3 0.05] [--frames N] [--compare-before] [--quick]
+        [--threads 2] [--score-thresholds 0.3 0.05] [--frames N] [--compare-before] [--spinning]
+        [--quick]
 """
 
 from __future__ import annotations
@@ -79,15 +80,25 @@ def use_reference_host_path(det: Any) -> None:
 class Streamed:
     """One export streamed over the drive, with its per-frame breakdown."""
 
-    def __init__(self, directory: Path, scans: Path, threads: int, threshold: float, before: bool = False) -> None:
+    def __init__(self, directory: Path, scans: Path, threads: int, threshold: float, before: bool = False,
+                 spinning: bool = False) -> None:
+        import functools
+
+        import tp_plugin.runtime.session as session_module
         from tp_plugin.data.drive import RecordedDrive
         from tp_plugin.postprocess import PostprocessConfig
         from tp_plugin.runtime import StreamingDetector
 
-        self.name = directory.name + (" (before)" if before else "")
+        self.name = directory.name + (" (before)" if before else "") + (" (spinning threads)" if spinning else "")
         self.drive = RecordedDrive(scans)
-        self.det = StreamingDetector(directory, postprocess=PostprocessConfig(score_threshold=threshold),
-                                     threads=threads)
+        options = session_module.session_options
+        if spinning:  # the runtime's sessions as they were before: worker threads spin after each run
+            session_module.session_options = functools.partial(options, spinning=True)  # type: ignore[assignment]
+        try:
+            self.det = StreamingDetector(directory, postprocess=PostprocessConfig(score_threshold=threshold),
+                                         threads=threads)
+        finally:
+            session_module.session_options = options  # type: ignore[assignment]
         if before:
             use_reference_host_path(self.det)
         self.feeds: dict[str, dict[str, Any]] = {}
@@ -138,6 +149,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="8 scans")
     parser.add_argument("--compare-before", action="store_true",
                         help="also stream each export with the host input path of before the speedups, interleaved")
+    parser.add_argument("--spinning", action="store_true",
+                        help="stream with onnxruntime's spinning worker threads (the runtime's sessions before); "
+                             "run it as its own process: threads spinning after one detector's frame slow the next")
     args = parser.parse_args(argv)
     if args.quick:
         args.frames = 8
@@ -150,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
     pipeline.decode_head_maps, pipeline.nms_boxes = decode, nms  # type: ignore[assignment]
     results = []
     for thr in args.score_thresholds:
-        runs = [Streamed(d, args.scans, args.threads, thr, before) for d in args.exports
+        runs = [Streamed(d, args.scans, args.threads, thr, before, args.spinning) for d in args.exports
                 for before in ((False, True) if args.compare_before else (False,))]
         n = len(runs[0].drive) if args.frames is None else min(args.frames, len(runs[0].drive))
         for _ in range(n):

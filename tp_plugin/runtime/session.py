@@ -13,8 +13,14 @@ if TYPE_CHECKING:
 DTYPES = {"float32": np.float32, "bool": np.bool_}
 
 
-def session_options(threads: int | None = None) -> Any:
-    """The runtime's onnxruntime SessionOptions (the same for every graph and model)."""
+def session_options(threads: int | None = None, spinning: bool = False) -> Any:
+    """The runtime's onnxruntime SessionOptions (the same for every graph and model).
+
+    Worker threads do not spin (`spinning` False): a detector runs two sessions in turn, with host work
+    between them, and the threads of one session spinning after its run take the cores from the next
+    graph and from the host (docs/benchmarks.md, "Spinning threads": at lite-120m the detector's dense call
+    took 1.5-2.9x as long with spinning threads, and a whole frame 1.4-2.2x as long).
+    """
     import onnxruntime as ort
 
     options = ort.SessionOptions()
@@ -22,6 +28,9 @@ def session_options(threads: int | None = None) -> Any:
     if threads is not None:
         options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1
+    if not spinning:
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        options.add_session_config_entry("session.inter_op.allow_spinning", "0")
     return options
 
 

@@ -1,13 +1,16 @@
 """Benchmark pillarize + encode (points -> BEV pseudo-image) against a plain OpenPCDet-style reference.
 
     .venv/bin/python benchmarks/bench_pillarize.py [--preset zod-120m] [--model pointpillars]
-        [--sizes 25000 50000 100000 200000 400000] [--repeats 7] [--threads 2] [--quick] [--write-docs FILE]
+        [--sizes 25000 50000 100000 200000 400000] [--repeats 7] [--threads 2] [--quick] [--no-onnx]
+        [--write-docs FILE]
 
 `ours` is the registry's encoder (`model.encoder`, eval mode, no_grad) at the preset. `reference` is written
 here the way OpenPCDet's dynamic pillar VFE does it: torch.unique over the cell ids of the valid points,
 scatter-mean for the pillar means (decoration), a per-point Linear, BatchNorm1d (eval) and ReLU over the
 (N, C) features, a scatter_reduce(amax) into the (P, C) pillars and a zero (C, L*W) canvas written at the
-pillars' cells. Both run on the same weights and the same points; the script checks that they agree.
+pillars' cells. `encoder.onnx` is the encoder exported at each size as `tp export` writes it, run by the
+runtime's onnxruntime session. All run on the same weights and the same points; the script checks that they
+agree.
 
 Each size: one warm-up each, then `--repeats` rounds that time ours, the reference and the encoder's graph
 path (`forward_graph`, the static-shape form eval ran before) back to back, rotating the order, so the
@@ -88,26 +91,52 @@ def timed(fn: Any) -> float:
     return time.perf_counter() - t0
 
 
-def bench_size(enc: PillarFeatureEncoder, model: Any, n: int, repeats: int) -> dict[str, Any]:
+def onnx_encoder(enc: PillarFeatureEncoder, points: torch.Tensor, mask: torch.Tensor, threads: int) -> Any:
+    """encoder.onnx of `enc` at these static shapes (as `tp export` writes it) on the runtime's onnxruntime session."""
+    import tempfile
+
+    import onnxruntime as ort
+
+    from tp_plugin.export.graphs import ENCODER_INPUTS, ENCODER_OUTPUTS, export_graph
+    from tp_plugin.runtime.session import session_options
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "encoder.onnx"
+        export_graph(enc, (points, mask), path, ENCODER_INPUTS, ENCODER_OUTPUTS)
+        session = ort.InferenceSession(str(path), session_options(threads), providers=["CPUExecutionProvider"])
+    feeds = {ENCODER_INPUTS[0]: points.numpy(), ENCODER_INPUTS[1]: mask.numpy()}
+    return lambda: torch.from_numpy(session.run(None, feeds)[0])
+
+
+def bench_size(enc: PillarFeatureEncoder, model: Any, n: int, repeats: int, threads: int,
+               with_onnx: bool) -> dict[str, Any]:
     points, mask = inputs(model, n)
     fns = {"ours": lambda: enc(points, mask), "ref": lambda: reference_encode(enc, points, mask),
            "graph": lambda: enc.forward_graph(points, mask)}
+    if with_onnx:
+        fns["onnx"] = onnx_encoder(enc, points, mask, threads)
     with torch.no_grad():
-        want, got = fns["ref"](), fns["ours"]()  # also the warm-up
-        fns["graph"]()
-        err = float((got - want).abs().max()) / max(1.0, float(want.abs().max()))
-        if not err < 1e-4:
-            raise AssertionError(f"N={n}: ours and the reference differ by {err:.2e} (relative to the max)")
+        want = fns["ref"]()  # also the warm-up
+        errs = {}
+        for name in [k for k in fns if k != "ref"]:
+            errs[name] = float((fns[name]() - want).abs().max()) / max(1.0, float(want.abs().max()))
+            if not errs[name] < 1e-4:
+                raise AssertionError(f"N={n}: {name} and the reference differ by {errs[name]:.2e} "
+                                     "(relative to the max)")
+        err = errs["ours"]
         times: dict[str, list[float]] = {k: [] for k in fns}
         names = list(fns)
         for k in range(repeats):  # rotate which goes first
-            for name in names[k % 3:] + names[:k % 3]:
+            for name in names[k % len(names):] + names[:k % len(names)]:
                 times[name].append(timed(fns[name]))
     row = {"n": n, "valid": int(mask.sum()), "pillars": int((want.amax(dim=1) > 0).sum()), "err": err}
     row.update({f"{k}_s": statistics.median(v) for k, v in times.items()})
     row.update({f"{k}_min_s": min(v) for k, v in times.items()})
     row["ratio"] = statistics.median(r / o for o, r in zip(times["ours"], times["ref"], strict=True))
     row["graph_ratio"] = statistics.median(r / o for o, r in zip(times["graph"], times["ref"], strict=True))
+    if with_onnx:
+        row["onnx_ratio"] = statistics.median(r / o for o, r in zip(times["onnx"], times["ref"], strict=True))
+        row["onnx_err"] = errs["onnx"]
     return row
 
 
@@ -132,16 +161,21 @@ def markdown(rows: list[dict[str, Any]], args: argparse.Namespace) -> str:
         "(`forward_graph`: what eval ran before the fast path, and what training and the ONNX export run); "
         "`speed-up` = median of the per-round ratios reference / ours (and reference / graph path). "
         "`best-of` = the same ratio of the fastest rounds (less exposed to other jobs' load). "
-        "Max difference: |ours - reference| relative to max(1, max |reference|).",
+        "Max difference: |ours - reference| relative to max(1, max |reference|)."
+        + (" `encoder.onnx` = the encoder exported at that N as `tp export` writes it (the graph path, static "
+           "shapes), on the runtime's onnxruntime session (CPUExecutionProvider, the same thread count, "
+           "worker threads that do not spin)." if args.onnx else ""),
         "",
         "| points N | pillars | ours ms | reference ms | graph path ms | speed-up vs reference | best-of | "
-        "graph path vs reference | max difference |",
-        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "graph path vs reference | max difference |" + (" encoder.onnx ms | encoder.onnx vs reference | "
+                                                          "encoder.onnx max difference |" if args.onnx else ""),
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|" + ("---:|---:|---:|" if args.onnx else ""),
     ]
     for r in rows:
+        onnx = (f" {1e3 * r['onnx_s']:.1f} | {r['onnx_ratio']:.2f}x | {r['onnx_err']:.1e} |" if args.onnx else "")
         lines.append(f"| {r['n']:,} | {r['pillars']:,} | {1e3 * r['ours_s']:.1f} | {1e3 * r['ref_s']:.1f} | "
                      f"{1e3 * r['graph_s']:.1f} | {r['ratio']:.2f}x | {r['ref_min_s'] / r['ours_min_s']:.2f}x | "
-                     f"{r['graph_ratio']:.2f}x | {r['err']:.1e} |")
+                     f"{r['graph_ratio']:.2f}x | {r['err']:.1e} |" + onnx)
     if len(rows) > 1:
         lines += ["", f"Scaling exponent (slope of log time vs log N, {rows[0]['n']:,} to {rows[-1]['n']:,} points): "
                   f"ours {exponent(rows, 'ours_s'):.2f}, reference {exponent(rows, 'ref_s'):.2f}, graph path "
@@ -157,6 +191,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--quick", action="store_true", help="sizes 25k, 100k and 200k, 3 rounds each")
+    parser.add_argument("--no-onnx", dest="onnx", action="store_false",
+                        help="skip the encoder.onnx column (an export per size)")
     parser.add_argument("--write-docs", type=Path, default=None, help=f"markdown file whose '{SECTION}' to set")
     parser.add_argument("--omp-wait-policy", default="PASSIVE", help="OMP_WAIT_POLICY to run under ('' = as set)")
     args = parser.parse_args(argv)
@@ -177,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
         enc.norm.bias.uniform_(-0.5, 0.5)
     rows = []
     for n in args.sizes:
-        row = bench_size(enc, model, n, args.repeats)
+        row = bench_size(enc, model, n, args.repeats, args.threads, args.onnx)
         print(f"N={n}: ours {1e3 * row['ours_s']:.1f} ms, reference {1e3 * row['ref_s']:.1f} ms, "
               f"{row['ratio']:.2f}x", file=sys.stderr, flush=True)
         rows.append(row)

@@ -186,6 +186,16 @@ VARIANTS: tuple[Variant, ...] = (
             overrides={"optim": {**PP_MORE_OPTIM, "lr": 0.0005}, "eval": {"every": 1500, "frames": 60},
                        "schedule": {"type": "cosine", "warmup_steps": 100, "min_lr_ratio": 0.01},
                        "checkpoint": {"every": 250, "keep_last": 3}}),
+    # the same cosine with a sparse rule of 6 points: of PointPillars v3's boxes on 20 test scenes rendered without
+    # road users, 41 of 60 are Pedestrians on trees, bins, bollards, poles and cabinets at a median 44 m with a
+    # median 4 points inside (pointpillars_thin: 37 with 6; benchmarks/bench_empty_boxes.py): blobs the training
+    # still called pedestrians, since min_points 3 kept 3-5 point boxes positive
+    Variant("pointpillars_mp6", "pointpillars", "PointPillars, sparse rule at 6 points (from v3)", (),
+            PP_THIN_STEPS, 120, init_weights="pointpillars-lite-120m-synth-v3", world={**NEG_WORLD, "num_frames": 8000},
+            data={"sparse_boxes": "background", "min_points": 6},
+            overrides={"optim": {**PP_MORE_OPTIM, "lr": 0.0005}, "eval": {"every": 1500, "frames": 60},
+                       "schedule": {"type": "cosine", "warmup_steps": 100, "min_lr_ratio": 0.01},
+                       "checkpoint": {"every": 250, "keep_last": 3}}),
     # MF PointPillars again, from the negatives cosine and on its world, twice the main MF's steps: the main one
     # (3,000 steps) ended at test mAP 0.259, far below the PointPillars it starts from (its encoder's first layer
     # starts afresh), and drew 6 unsupported boxes on an Ouster frame

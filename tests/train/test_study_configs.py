@@ -37,7 +37,7 @@ def resolved(study, name: str, root: Path, seed: int = 0) -> dict:
 def test_every_variant_is_a_valid_train_config(study, tmp_path):
     load_builtins()
     names = [v.name for v in study.VARIANTS]
-    assert len(set(names)) == len(names) == 24
+    assert len(set(names)) == len(names) == 25
     for name in names:
         cfg = resolved(study, name, tmp_path)
         assert cfg["steps"] == study.BY_NAME[name].steps and cfg["train_data"]["split"] == "train"
@@ -105,6 +105,11 @@ def test_a_variant_starts_from_shipped_weights_and_trains_on_its_own_world(study
     thin = resolved(study, "pointpillars_thin", tmp_path)  # PointPillars v3 again, on the long cosine's world
     assert thin["transfer"]["init_from"] == pp3["transfer"]["init_from"] and thin["transfer"]["widen"] == []
     assert thin["train_data"] == long["train_data"] and thin["data"]["sparse_boxes"] == "background"
+    mp6 = resolved(study, "pointpillars_mp6", tmp_path)  # the same cosine with the sparse rule at 6 points
+    assert mp6["data"]["min_points"] == 6 and thin["data"]["min_points"] == 3
+    assert {k: v for k, v in mp6["data"].items() if k != "min_points"} == {
+        k: v for k, v in thin["data"].items() if k != "min_points"}
+    assert mp6["train_data"] == thin["train_data"] and mp6["transfer"] == thin["transfer"]
     assert study.lineage("mf_pointpillars_pp3") == [*study.lineage("pointpillars_long"), "mf_pointpillars_pp3"]
 
 

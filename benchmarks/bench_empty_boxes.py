@@ -4,7 +4,8 @@ The world probes (bench_world_probes.py) count the boxes at score >= 0.3 on test
 road users; every such box is false. This script says what is under each one: the scene's static props whose
 solids have their centre inside the box's footprint grown by `--margin` metres (the world knows its props by
 name: tree, pole, bin, hedge, ...), else "nothing" (ground, or a wall's face). Per class: boxes, their points,
-and the props they sit on. It reads the model's output as it is; nothing is filtered.
+how many of those with fewer than 3 points have 3 or more within 1 m of the box (a box beside an object), and
+the props they sit on. It reads the model's output as it is; nothing is filtered.
 
     .venv/bin/python benchmarks/bench_empty_boxes.py EXPORT_DIR [--scenes 20] [--world paper | --trained-world NAME]
         [--score-threshold 0.3] [--margin 0.5]
@@ -70,6 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     points: dict[str, list[int]] = defaultdict(list)
     scores: dict[str, list[float]] = defaultdict(list)
     ranges: dict[str, list[float]] = defaultdict(list)
+    sparse_near: dict[str, list[int]] = defaultdict(list)  # boxes with < 3 points: points within 1 m of them
     total = 0
     for index in range(args.scenes):
         scene = dataset.scene(index, args.scans_per_frame)
@@ -79,6 +81,7 @@ def main(argv: list[str] | None = None) -> int:
             boxes = det.step(scan)
         key = scans[-1]
         counts = box_point_counts(key.points, boxes)
+        near = box_point_counts(key.points, boxes, margin=1.0)
         assert boxes.score is not None
         for i in range(len(boxes.center)):
             name = CLASS_NAMES[int(boxes.label[i])]
@@ -87,6 +90,8 @@ def main(argv: list[str] | None = None) -> int:
             under = props_under(scene, (centre[0], centre[1], *boxes.size[i, :2], yaw), args.margin)
             per_class[name].update(under or ["nothing"])
             points[name].append(int(counts[i]))
+            if counts[i] < 3:
+                sparse_near[name].append(int(near[i]))
             scores[name].append(float(boxes.score[i]))
             ranges[name].append(float(np.hypot(*boxes.center[i, :2])))
         total += len(boxes.center)
@@ -94,15 +99,16 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{args.export.name}: {args.scenes} test scenes without road users (sensors {sensors}), "
           f"{total} boxes at score >= {args.score_threshold:g} ({total / args.scenes:.2f} a frame); props: solids "
           f"centred within the footprint + {args.margin:g} m\n")
-    print("| class | boxes | median score | median range m | median points inside | < 3 points | props under the "
-          "boxes (count) |")
-    print("|---|---:|---:|---:|---:|---:|---|")
+    print("| class | boxes | median score | median range m | median points inside | < 3 points | of them, >= 3 "
+          "points within 1 m | props under the boxes (count) |")
+    print("|---|---:|---:|---:|---:|---:|---:|---|")
     for name in CLASS_NAMES:
         if not points[name]:
             continue
         props = ", ".join(f"{p} {n}" for p, n in per_class[name].most_common(8))
         print(f"| {name} | {len(points[name])} | {np.median(scores[name]):.2f} | {np.median(ranges[name]):.0f} | "
-              f"{np.median(points[name]):.0f} | {sum(p < 3 for p in points[name])} | {props} |")
+              f"{np.median(points[name]):.0f} | {sum(p < 3 for p in points[name])} | "
+              f"{sum(n >= 3 for n in sparse_near[name])} | {props} |")
     return 0
 
 

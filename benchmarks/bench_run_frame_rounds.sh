@@ -1,0 +1,25 @@
+#!/usr/bin/env bash
+# A `tp run --scans` frame with and without spinning onnxruntime threads, one process per (model, setting),
+# the settings alternating, two rounds (docs/benchmarks.md, "A `tp run --scans` frame after issue 24").
+#   bash benchmarks/bench_run_frame_rounds.sh EXPORTS_DIR PRESET DRIVE [extra bench_run_frame.py args, e.g. --frames 8]
+# EXPORTS_DIR holds MODEL-PRESET export folders (as bench_onnx_frames.py --exports); DRIVE a `tp data
+# synthetic-drive` folder. One detector per process, as `tp run` runs: threads still spinning after one
+# detector's frame would slow the next detector's in an interleaved run.
+set -euo pipefail
+if [ $# -lt 3 ]; then
+  echo "usage: bash benchmarks/bench_run_frame_rounds.sh EXPORTS_DIR PRESET DRIVE [bench_run_frame.py args]" >&2
+  exit 2
+fi
+exports=$1 preset=$2 drive=$3
+shift 3
+root=$(cd "$(dirname "$0")/.." && pwd)
+python=${PYTHON:-$root/.venv/bin/python}
+for round in 1 2; do
+  for model in pointpillars mf_pointpillars timepillars; do
+    for spinning in "" --spinning; do
+      echo "## round $round $model ${spinning:-(runtime sessions)}"
+      "$python" "$root/benchmarks/bench_run_frame.py" "$exports/$model-$preset" --scans "$drive" \
+        --score-thresholds 0.3 $spinning "$@" | grep "^| $model"
+    done
+  done
+done

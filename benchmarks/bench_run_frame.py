@@ -3,14 +3,15 @@
 For each export directory, the scans of a recorded drive (`tp data synthetic-drive`) are streamed as
 `tp run DIR --scans FOLDER --threads T` does (tp_plugin.data.drive.RecordedDrive, StreamingDetector.step,
 torch on one thread). Per frame, the two graphs are then run once more, alone (InferenceSession.run on the
-very feeds of that frame), so every frame has its own side-by-side reference. `read` = loading the scan file
-(RecordedDrive), `prepare` = the detector's host input building (aggregation, range filter, N_t matching,
-break checks), `encoder` / `dense` = the detector's graph calls (dense with the ego map), `decode` / `NMS` =
+very feeds of that frame), so every frame has its own side-by-side reference. `read` = the wait for the next
+scan (drive_items, which reads it ahead in a thread; `--no-read-ahead`: the file load itself), `prepare` =
+the detector's host input building (aggregation, range filter, N_t matching, break checks), `encoder` /
+`dense` = the detector's graph calls (dense with the host's motion input), `decode` / `NMS` =
 the post-processing (timed by wrapping the two functions of tp_plugin.postprocess.pipeline). Medians over the
 frames after the first (warm-up). Each score threshold runs in turn, all drives/models interleaved per frame.
 
     .venv/bin/python benchmarks/bench_run_frame.py EXPORT_DIR [EXPORT_DIR ...] --scans FOLDER
-        [--threads 2] [--score-thresholds 0.3 0.05] [--frames N] [--compare-before] [--spinning]
+        [--threads 2] [--score-thresholds 0.3 0.05] [--frames N] [--compare-before] [--spinning] [--no-read-ahead]
         [--quick]
 """
 
@@ -81,7 +82,7 @@ class Streamed:
     """One export streamed over the drive, with its per-frame breakdown."""
 
     def __init__(self, directory: Path, scans: Path, threads: int, threshold: float, before: bool = False,
-                 spinning: bool = False) -> None:
+                 spinning: bool = False, prefetch: bool = True) -> None:
         import functools
 
         import tp_plugin.runtime.session as session_module
@@ -89,7 +90,8 @@ class Streamed:
         from tp_plugin.postprocess import PostprocessConfig
         from tp_plugin.runtime import StreamingDetector
 
-        self.name = directory.name + (" (before)" if before else "") + (" (spinning threads)" if spinning else "")
+        self.name = (directory.name + (" (before)" if before else "") + (" (spinning threads)" if spinning else "")
+                     + ("" if prefetch else " (no read-ahead)"))
         self.drive = RecordedDrive(scans)
         options = session_module.session_options
         if spinning:  # the runtime's sessions as they were before: worker threads spin after each run
@@ -113,7 +115,9 @@ class Streamed:
             session.run = recording
         self.rows: list[dict[str, float]] = []
         self.boxes: list[int] = []
-        self.stream = self.drive.scans()
+        from tp_plugin.runtime.stream import drive_items
+
+        self.stream = drive_items(self.drive, prefetch=prefetch)  # as `tp run --scans` reads the drive
 
     def frame(self, decode: Timed, nms: Timed) -> None:
         t0 = time.perf_counter()
@@ -149,6 +153,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="8 scans")
     parser.add_argument("--compare-before", action="store_true",
                         help="also stream each export with the host input path of before the speedups, interleaved")
+    parser.add_argument("--no-read-ahead", dest="prefetch", action="store_false",
+                        help="read each scan file when its frame starts (drive_items(prefetch=False), as before)")
     parser.add_argument("--spinning", action="store_true",
                         help="stream with onnxruntime's spinning worker threads (the runtime's sessions before); "
                              "run it as its own process: threads spinning after one detector's frame slow the next")
@@ -164,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
     pipeline.decode_head_maps, pipeline.nms_boxes = decode, nms  # type: ignore[assignment]
     results = []
     for thr in args.score_thresholds:
-        runs = [Streamed(d, args.scans, args.threads, thr, before, args.spinning) for d in args.exports
+        runs = [Streamed(d, args.scans, args.threads, thr, before, args.spinning, args.prefetch) for d in args.exports
                 for before in ((False, True) if args.compare_before else (False,))]
         n = len(runs[0].drive) if args.frames is None else min(args.frames, len(runs[0].drive))
         for _ in range(n):

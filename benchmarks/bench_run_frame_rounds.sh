@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
-# A `tp run --scans` frame with and without spinning onnxruntime threads, one process per (model, setting),
-# the settings alternating, two rounds (docs/benchmarks.md, "A `tp run --scans` frame after issue 24").
-#   bash benchmarks/bench_run_frame_rounds.sh EXPORTS_DIR PRESET DRIVE [extra bench_run_frame.py args, e.g. --frames 8]
+# A `tp run --scans` frame as the runtime runs it against one earlier setting (BASELINE, a bench_run_frame.py
+# flag: --spinning by default, or --no-read-ahead), one process per (model, setting), the two alternating,
+# two rounds (docs/benchmarks.md, "A `tp run --scans` frame after issue 24").
+#   [BASELINE=--no-read-ahead] bash benchmarks/bench_run_frame_rounds.sh EXPORTS_DIR PRESET DRIVE [extra args,
+#   e.g. --frames 8]
 # EXPORTS_DIR holds MODEL-PRESET export folders (as bench_onnx_frames.py --exports); DRIVE a `tp data
 # synthetic-drive` folder. One detector per process, as `tp run` runs: threads still spinning after one
 # detector's frame would slow the next detector's in an interleaved run.
@@ -16,10 +18,10 @@ root=$(cd "$(dirname "$0")/.." && pwd)
 python=${PYTHON:-$root/.venv/bin/python}
 for round in 1 2; do
   for model in pointpillars mf_pointpillars timepillars; do
-    for spinning in "" --spinning; do
-      echo "## round $round $model ${spinning:-(runtime sessions)}"
+    for setting in "" "${BASELINE:---spinning}"; do
+      echo "## round $round $model ${setting:-(the runtime as it is)}"
       "$python" "$root/benchmarks/bench_run_frame.py" "$exports/$model-$preset" --scans "$drive" \
-        --score-thresholds 0.3 $spinning "$@" | grep "^| $model"
+        --score-thresholds 0.3 $setting "$@" | grep "^| $model"
     done
   done
 done

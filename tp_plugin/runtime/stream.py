@@ -84,10 +84,35 @@ def run_stream(detector: StreamingDetector, items: Iterable[StreamItem], *,
         yield FrameResult(item.frame_id, boxes, info, box_support(item.scan.points, boxes, min_points), item.truth)
 
 
-def drive_items(drive: RecordedDrive, on_issue: Callable[[DriveIssue], None] | None = None) -> Iterator[StreamItem]:
-    """The scans of a recorded drive (in the ego frame when the drive has an extrinsic), frame id = file stem."""
-    for scan in drive.scans(on_issue=on_issue):
-        yield StreamItem(scan.frame_id, scan.scan, None, scan.after_gap)
+def drive_items(drive: RecordedDrive, on_issue: Callable[[DriveIssue], None] | None = None, *,
+                prefetch: bool = True) -> Iterator[StreamItem]:
+    """The scans of a recorded drive (in the ego frame when the drive has an extrinsic), frame id = file stem.
+
+    With `prefetch` the next scan file is read in a worker thread while the caller works on the current one
+    (the graphs release the GIL: a lite-120m frame no longer waits 2-3 ms for its file). The items and the
+    issues are the same, in the same order: issues met while reading a scan reach on_issue on the caller's
+    thread just before that scan's item, as without prefetch.
+    """
+    if not prefetch:
+        for scan in drive.scans(on_issue=on_issue):
+            yield StreamItem(scan.frame_id, scan.scan, None, scan.after_gap)
+        return
+    from concurrent.futures import ThreadPoolExecutor
+
+    pending: list[DriveIssue] = []  # written by the worker only while the caller waits on it
+    scans = drive.scans(on_issue=pending.append)
+    with ThreadPoolExecutor(1, thread_name_prefix="tp-scan-read") as pool:
+        ahead = pool.submit(next, scans, None)
+        while True:
+            got = ahead.result()  # the worker is idle from here until the next submit
+            issues, pending[:] = list(pending), []
+            for issue in issues:
+                if on_issue is not None:
+                    on_issue(issue)
+            if got is None:
+                return
+            ahead = pool.submit(next, scans, None)
+            yield StreamItem(got.frame_id, got.scan, None, got.after_gap)
 
 
 def synthetic_frame_id(keyframe_id: str, back: int) -> str:

@@ -196,6 +196,15 @@ VARIANTS: tuple[Variant, ...] = (
             overrides={"optim": {**PP_MORE_OPTIM, "lr": 0.0005}, "eval": {"every": 1500, "frames": 60},
                        "schedule": {"type": "cosine", "warmup_steps": 100, "min_lr_ratio": 0.01},
                        "checkpoint": {"every": 250, "keep_last": 3}}),
+    # the same cosine with the focal loss weighing background cells more (alpha 0.25, RetinaNet's, against 0.5):
+    # the false boxes on empty scenes are props beside which a few points look like a pedestrian
+    # (pointpillars_thin and _mp6 moved them little), so the background they sit on gets more of the loss
+    Variant("pointpillars_bg", "pointpillars", "PointPillars, focal alpha 0.25 (from v3)", (),
+            PP_THIN_STEPS, 120, init_weights="pointpillars-lite-120m-synth-v3", world={**NEG_WORLD, "num_frames": 8000},
+            data={"sparse_boxes": "background"},
+            overrides={"optim": {**PP_MORE_OPTIM, "lr": 0.0005}, "eval": {"every": 1500, "frames": 60},
+                       "schedule": {"type": "cosine", "warmup_steps": 100, "min_lr_ratio": 0.01},
+                       "checkpoint": {"every": 250, "keep_last": 3}, "loss": {"alpha": 0.25}}),
     # MF PointPillars again, from the negatives cosine and on its world, twice the main MF's steps: the main one
     # (3,000 steps) ended at test mAP 0.259, far below the PointPillars it starts from (its encoder's first layer
     # starts afresh), and drew 6 unsupported boxes on an Ouster frame

@@ -37,7 +37,7 @@ def resolved(study, name: str, root: Path, seed: int = 0) -> dict:
 def test_every_variant_is_a_valid_train_config(study, tmp_path):
     load_builtins()
     names = [v.name for v in study.VARIANTS]
-    assert len(set(names)) == len(names) == 25
+    assert len(set(names)) == len(names) == 26
     for name in names:
         cfg = resolved(study, name, tmp_path)
         assert cfg["steps"] == study.BY_NAME[name].steps and cfg["train_data"]["split"] == "train"
@@ -110,6 +110,9 @@ def test_a_variant_starts_from_shipped_weights_and_trains_on_its_own_world(study
     assert {k: v for k, v in mp6["data"].items() if k != "min_points"} == {
         k: v for k, v in thin["data"].items() if k != "min_points"}
     assert mp6["train_data"] == thin["train_data"] and mp6["transfer"] == thin["transfer"]
+    bg = resolved(study, "pointpillars_bg", tmp_path)  # the same cosine, background weighed more by the focal loss
+    assert bg["loss"]["alpha"] == 0.25 and thin["loss"]["alpha"] == 0.5
+    assert bg["data"] == thin["data"] and bg["train_data"] == thin["train_data"]
     assert study.lineage("mf_pointpillars_pp3") == [*study.lineage("pointpillars_long"), "mf_pointpillars_pp3"]
 
 

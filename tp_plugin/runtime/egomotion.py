@@ -22,9 +22,17 @@ _MAPS: dict[BevGrid, np.ndarray] = {}  # the first map made on each memory grid 
 _MOTION_CHANNELS = 6
 
 
+def _normalised(transform6: np.ndarray) -> np.ndarray:
+    """The six normalised transform values (6,) float32 of `normalise_transform6`, as the ego map holds them."""
+    from tp_plugin.models.motion import normalise_transform6
+
+    values: Any = normalise_transform6(transform6)
+    return np.asarray(values.numpy() if hasattr(values, "numpy") else values, dtype=np.float32)[0]
+
+
 def _base_map(memory_grid: BevGrid, transform6: np.ndarray) -> np.ndarray:
     """The model family's ego map of `transform6` (1, 6), made once per grid; later calls copy its coordinates."""
-    from tp_plugin.models.motion import make_ego_map, normalise_transform6
+    from tp_plugin.models.motion import make_ego_map
 
     base = _MAPS.get(memory_grid)
     if base is None:
@@ -34,9 +42,7 @@ def _base_map(memory_grid: BevGrid, transform6: np.ndarray) -> np.ndarray:
             _MAPS[memory_grid] = arr.copy()
         return arr
     arr = base.copy()
-    values: Any = normalise_transform6(transform6)
-    arr[0, :_MOTION_CHANNELS] = np.asarray(values.numpy() if hasattr(values, "numpy") else values,
-                                           dtype=np.float32)[0, :, None, None]
+    arr[0, :_MOTION_CHANNELS] = _normalised(transform6)[:, None, None]
     return arr
 
 
@@ -57,14 +63,18 @@ def ego_map(memory_grid: BevGrid, relative: np.ndarray, shape: tuple[int, ...]) 
 def motion_gates(spec: HostGates, memory_grid: BevGrid, relative: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
     """The gate maps (1, G, H, W) float32 of T(t-1 -> t) for a dense.onnx that takes ``motion_gates``.
 
-    Read from the ego map's values (its six normalised motion values and its coordinate channels), so
-    the normalisation and the cell centres are the model family's own.
+    From the ego map's own values (its six normalised motion values and its coordinate channels, those of
+    the map cached per memory grid), so the normalisation and the cell centres are the model family's own;
+    no ego map is built per frame.
     """
     from tp_plugin.models.host_gates import gate_maps
 
-    ego = ego_map(memory_grid, relative, (1, 8, memory_grid.nx, memory_grid.ny))
-    gates = gate_maps(spec, ego[0, :_MOTION_CHANNELS, 0, 0], ego[0, _MOTION_CHANNELS, :, 0],
-                      ego[0, _MOTION_CHANNELS + 1, 0, :])
+    transform6 = reduce_to_2d(relative)[None]
+    base = _MAPS.get(memory_grid)
+    if base is None:  # the first frame on this grid builds (and caches) the map
+        base = ego_map(memory_grid, relative, (1, 8, memory_grid.nx, memory_grid.ny))
+    gates = gate_maps(spec, _normalised(transform6), base[0, _MOTION_CHANNELS, :, 0],
+                      base[0, _MOTION_CHANNELS + 1, 0, :])
     if gates.shape != tuple(shape):
         raise ValueError(f"the manifest's motion_gates give {gates.shape} on the {memory_grid.nx} x {memory_grid.ny} "
                          f"memory grid, dense.onnx expects motion_gates {tuple(shape)}")

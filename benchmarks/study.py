@@ -124,6 +124,11 @@ NEG_WORLD = {"clutter": 1.5, "scenes": [{"type": k, "weight": w, "empty": 0.15} 
 >= 0.3 on 12 test scenes rendered without road users, 26 of 40 Pedestrian boxes on bollards, bins, poles and
 trees, Vehicle boxes on trailers and bushes: props the detector had met too seldom without a road user
 beside them. Val and test stay on the default world."""
+V3_COSINE = {"optim": {**PP_MORE_OPTIM, "lr": 0.0005}, "eval": {"every": 1500, "frames": 60},
+             "schedule": {"type": "cosine", "warmup_steps": 100, "min_lr_ratio": 0.01},
+             "checkpoint": {"every": 250, "keep_last": 3}}
+"""The cosine that continues the shipped PointPillars v3 (pointpillars_thin, _mp6, _bg): half the long cosine's
+peak rate, on the long cosine's world (NEG_WORLD over 8,000 scenes)."""
 
 VARIANTS: tuple[Variant, ...] = (
     # the three main models: `tp train`'s shipped lite-120m configs (PointPillars' unchanged)
@@ -182,29 +187,20 @@ VARIANTS: tuple[Variant, ...] = (
     # users had fewer than 3 points inside (3.0 boxes a frame at score >= 0.3)
     Variant("pointpillars_thin", "pointpillars", "PointPillars, sparse rule after thinning (from v3)", (),
             PP_THIN_STEPS, 120, init_weights="pointpillars-lite-120m-synth-v3", world={**NEG_WORLD, "num_frames": 8000},
-            data={"sparse_boxes": "background"},
-            overrides={"optim": {**PP_MORE_OPTIM, "lr": 0.0005}, "eval": {"every": 1500, "frames": 60},
-                       "schedule": {"type": "cosine", "warmup_steps": 100, "min_lr_ratio": 0.01},
-                       "checkpoint": {"every": 250, "keep_last": 3}}),
+            data={"sparse_boxes": "background"}, overrides=V3_COSINE),
     # the same cosine with a sparse rule of 6 points: of PointPillars v3's boxes on 20 test scenes rendered without
     # road users, 41 of 60 are Pedestrians on trees, bins, bollards, poles and cabinets at a median 44 m with a
     # median 4 points inside (pointpillars_thin: 37 with 6; benchmarks/bench_empty_boxes.py): blobs the training
     # still called pedestrians, since min_points 3 kept 3-5 point boxes positive
     Variant("pointpillars_mp6", "pointpillars", "PointPillars, sparse rule at 6 points (from v3)", (),
             PP_THIN_STEPS, 120, init_weights="pointpillars-lite-120m-synth-v3", world={**NEG_WORLD, "num_frames": 8000},
-            data={"sparse_boxes": "background", "min_points": 6},
-            overrides={"optim": {**PP_MORE_OPTIM, "lr": 0.0005}, "eval": {"every": 1500, "frames": 60},
-                       "schedule": {"type": "cosine", "warmup_steps": 100, "min_lr_ratio": 0.01},
-                       "checkpoint": {"every": 250, "keep_last": 3}}),
+            data={"sparse_boxes": "background", "min_points": 6}, overrides=V3_COSINE),
     # the same cosine with the focal loss weighing background cells more (alpha 0.25, RetinaNet's, against 0.5):
     # the false boxes on empty scenes are props beside which a few points look like a pedestrian
     # (pointpillars_thin and _mp6 moved them little), so the background they sit on gets more of the loss
     Variant("pointpillars_bg", "pointpillars", "PointPillars, focal alpha 0.25 (from v3)", (),
             PP_THIN_STEPS, 120, init_weights="pointpillars-lite-120m-synth-v3", world={**NEG_WORLD, "num_frames": 8000},
-            data={"sparse_boxes": "background"},
-            overrides={"optim": {**PP_MORE_OPTIM, "lr": 0.0005}, "eval": {"every": 1500, "frames": 60},
-                       "schedule": {"type": "cosine", "warmup_steps": 100, "min_lr_ratio": 0.01},
-                       "checkpoint": {"every": 250, "keep_last": 3}, "loss": {"alpha": 0.25}}),
+            data={"sparse_boxes": "background"}, overrides={**V3_COSINE, "loss": {"alpha": 0.25}}),
     # MF PointPillars again, from the negatives cosine and on its world, twice the main MF's steps: the main one
     # (3,000 steps) ended at test mAP 0.259, far below the PointPillars it starts from (its encoder's first layer
     # starts afresh), and drew 6 unsupported boxes on an Ouster frame

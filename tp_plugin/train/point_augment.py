@@ -114,7 +114,8 @@ def thinned_boxes(before: Frame, after: Frame, min_points: int = 1, drop_sparse:
     b = after.boxes
     sides = ((before.key, *before.past), (after.key, *after.past))
     key_grid = PointGrid(before.key.points)
-    grids: dict[tuple[int, int], PointGrid] = {}  # (0 before / 1 after, scan): built when first looked up
+    # (0 before / 1 after, scan): built when first looked up; before's keyframe is needed for every box
+    grids: dict[tuple[int, int], PointGrid] = {(0, 0): key_grid}
 
     def count(m: int, side: int) -> int:
         """Box m's points in one side's scans, counted scan by scan until min_points are found."""

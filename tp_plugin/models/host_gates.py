@@ -2,8 +2,8 @@
 
 The shift warp (tp_plugin.models.shift_warp) moves h_prev by gated one-hot shifts. Its gates depend only
 on the ego map (the six normalised motion values m and each cell's coordinates c = (x / 50 m, y / 50 m))
-and on the two 1x1 displacement convs; inside dense.onnx they took ~70 small nodes over full memory-grid
-maps (3% of the dense FLOPs, a third to a half of its CPU time). Exported models compute them here instead
+and on the two 1x1 displacement convs; inside dense.onnx they took 61-63 small onnxruntime nodes over full
+memory-grid maps (12-25% of its kernel time, docs/benchmarks.md). Exported models compute them here instead
 and feed them as a graph input; the graph keeps only the data path on h_prev (shift, gate repeat, Mul, sum).
 
 Why this is cheap and exact. The displacement of one axis is a linear map, without bias, of the features

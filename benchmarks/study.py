@@ -116,6 +116,7 @@ NEG_STEPS = 2000
 PP_THIN_STEPS = 3000  # 0.5 s a step alone on 1 thread (pointpillars_long's median)
 MF_PP3_STEPS = 4000  # about 0.7 s a step on 1 thread (mf_pointpillars_neg's median): one session's training
 LONG_STEPS = 6000
+PP_BG_LONG_STEPS = 8000  # about 0.6 s a step beside one other training: 80 minutes
 NEG_WORLD = {"clutter": 1.5, "scenes": [{"type": k, "weight": w, "empty": 0.15} for k, w in
                                         (("street", 0.3), ("junction", 0.3), ("parking_lot", 0.15),
                                          ("open_area", 0.13), ("plaza", 0.12))]}
@@ -201,6 +202,17 @@ VARIANTS: tuple[Variant, ...] = (
     Variant("pointpillars_bg", "pointpillars", "PointPillars, focal alpha 0.25 (from v3)", (),
             PP_THIN_STEPS, 120, init_weights="pointpillars-lite-120m-synth-v3", world={**NEG_WORLD, "num_frames": 8000},
             data={"sparse_boxes": "background"}, overrides={**V3_COSINE, "loss": {"alpha": 0.25}}),
+    # a long cosine from it, at the long cosine's peak rate: of every change tried on the boxes a frame on scenes
+    # without road users, more steps moved them most (pointpillars_neg 3.9 after 2,000 steps, pointpillars_long
+    # 3.0 after 6,000 more; the sparse rules and alpha 0.25 after 3,000: 2.35-2.9), and val mAP still rose at the
+    # end of every cosine (pointpillars_bg 0.373 -> 0.383 over its second half): at batch 2 these detectors have
+    # seen 40,000 samples, a few percent of a usual PointPillars schedule
+    Variant("pointpillars_bg_long", "pointpillars", "PointPillars, long cosine from pointpillars_bg (alpha 0.25)", (),
+            PP_BG_LONG_STEPS, 240, init="pointpillars_bg", world={**NEG_WORLD, "num_frames": 8000},
+            data={"sparse_boxes": "background"},
+            overrides={"optim": PP_MORE_OPTIM, "eval": {"every": 2000, "frames": 60}, "loss": {"alpha": 0.25},
+                       "schedule": {"type": "cosine", "warmup_steps": 200, "min_lr_ratio": 0.01},
+                       "checkpoint": {"every": 250, "keep_last": 3}}),
     # MF PointPillars again, from the negatives cosine and on its world, twice the main MF's steps: the main one
     # (3,000 steps) ended at test mAP 0.259, far below the PointPillars it starts from (its encoder's first layer
     # starts afresh), and drew 6 unsupported boxes on an Ouster frame
@@ -218,6 +230,15 @@ VARIANTS: tuple[Variant, ...] = (
             overrides={"optim": {**PP_MORE_OPTIM, "lr": 0.0005}, "eval": {"every": 2000, "frames": 60},
                        "schedule": {"type": "cosine", "warmup_steps": 100, "min_lr_ratio": 0.01},
                        "checkpoint": {"every": 250, "keep_last": 3}}),
+    # the same widened start from `pointpillars_bg` (v3 continued with focal alpha 0.25), with its alpha: on the
+    # Ouster drive PointPillars went from 1, 3, 5 unsupported boxes (v3) to 1, 3, 1 with it, and the MF weights
+    # shipped (v2) are the one model over the issue's 5 (4, 6, 4); mf_pointpillars_pp3 was lost twice unfinished
+    Variant("mf_pointpillars_bg", "mf_pointpillars", "MF PointPillars, from pointpillars_bg (time lag widened in)",
+            (), MF_PP3_STEPS, 150, init="pointpillars_bg", world=NEG_WORLD,
+            widen=("encoder.linear@4",), data={"sparse_boxes": "background"},
+            overrides={"optim": {**PP_MORE_OPTIM, "lr": 0.0005}, "eval": {"every": 2000, "frames": 60},
+                       "schedule": {"type": "cosine", "warmup_steps": 100, "min_lr_ratio": 0.01},
+                       "checkpoint": {"every": 250, "keep_last": 3}, "loss": {"alpha": 0.25}}),
     # TimePillars on the long PointPillars' frozen encoder and backbone: one cosine of 2,500 steps (what a session
     # had left beside the MF run) at the shipped config's peak rate with cold starts in the cycle (k in [0, 10]);
     # the main TimePillars took two cosines (6,000 steps) on the older PointPillars

@@ -37,7 +37,7 @@ def resolved(study, name: str, root: Path, seed: int = 0) -> dict:
 def test_every_variant_is_a_valid_train_config(study, tmp_path):
     load_builtins()
     names = [v.name for v in study.VARIANTS]
-    assert len(set(names)) == len(names) == 26
+    assert len(set(names)) == len(names) == 28
     for name in names:
         cfg = resolved(study, name, tmp_path)
         assert cfg["steps"] == study.BY_NAME[name].steps and cfg["train_data"]["split"] == "train"

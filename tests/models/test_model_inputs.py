@@ -44,3 +44,72 @@ def test_frame_points_and_errors() -> None:
         frame_points(Frame(key, [newer]), num_scans=2, time_lag=True)
     with pytest.raises(ValueError, match="num_scans must be >= 1"):
         aggregate_scans(key, [], 0)
+
+
+def rig(rng: np.random.Generator, n: int, yaw: float, tilt: float) -> np.ndarray:
+    """A 4x4 move with a yaw, a small roll and pitch and a shift of a few metres."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    rz = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    cr, sr = np.cos(tilt), np.sin(tilt)
+    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    out = np.eye(4)
+    out[:3, :3] = rz @ rx
+    out[:3, 3] = rng.uniform(-6, 6, 3)
+    return out
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.05, 1.3, np.pi])
+@pytest.mark.parametrize("time_lag", [True, False])
+def test_aggregate_in_range_is_the_filtered_aggregate(yaw: float, time_lag: bool) -> None:
+    """The same float32 rows, in the same order, as aggregate_scans then in_range_mask (the oracle), with points
+    put just inside and just outside every bound after the move, and non-finite values in every column."""
+    from tp_plugin.data.transforms import relative_transform
+    from tp_plugin.data.types import BevGrid
+    from tp_plugin.models.inputs import aggregate_in_range
+    from tp_plugin.models.pillars import in_range_mask
+
+    rng = np.random.default_rng(int(yaw * 100) + time_lag)
+    grid = BevGrid(x_range=(0.0, 120.0), y_range=(-40.0, 40.0), z_range=(-3.0, 5.0), cell_size=0.4)
+    key_pose = pose_from_xy_yaw(30.0, -4.0, 0.4)
+    scans = [Scan(np.zeros((0, 4), np.float32), 1.0, key_pose)]
+    for k in (1, 2):
+        pose = key_pose @ rig(rng, 0, yaw * k / 2, 0.02 * k)
+        move = relative_transform(key_pose, pose)
+        pts = np.c_[rng.uniform(-200, 200, (20000, 2)), rng.uniform(-5, 7, 20000), rng.uniform(0, 1, 20000)]
+        # points that land 1e-4 m either side of each bound of the grid after the move
+        edge = np.c_[rng.uniform(1, 119, (800, 2)), rng.uniform(-2.5, 4.5, 800)]
+        edge[:, 1] -= 60.0
+        for i, b in enumerate((0.0, 120.0, -40.0, 40.0)):
+            edge[200 * i: 200 * i + 200, i // 2] = b + rng.choice([-1e-4, 1e-4, 0.0], 200)
+        back = (np.linalg.inv(move) @ np.c_[edge, np.ones(len(edge))].T).T[:, :3]
+        pts = np.r_[pts, np.c_[back, rng.uniform(0, 1, len(back))]].astype(np.float32)
+        pts[rng.choice(len(pts), 40, replace=False), rng.integers(0, 4, 40)] = np.nan
+        pts[rng.choice(len(pts), 10, replace=False), rng.integers(0, 3, 10)] = np.inf
+        scans.append(Scan(pts, 1.0 - 0.1 * k, pose))
+    scans[0] = Scan(scans[1].points[::-1].copy(), 1.0, key_pose)  # a key scan with edge points and NaNs too
+    with np.errstate(invalid="ignore"):  # inf * 0 in the moves of the non-finite points
+        full = aggregate_scans(scans[0], scans[1:], 3, time_lag)
+        got = aggregate_in_range(scans[0], scans[1:], 3, time_lag, grid)
+    expected = full[in_range_mask(full, grid)]
+    assert got.dtype == np.float32 and 1500 < len(got) < len(full) // 4
+    np.testing.assert_array_equal(got, expected)
+    with np.errstate(invalid="ignore"):
+        assert aggregate_in_range(scans[0], scans[1:], 2, time_lag, grid).shape[0] < len(got)
+
+
+def test_aggregate_in_range_without_a_bound_moves_every_point() -> None:
+    """An unbounded z range or a huge shift: no prefilter, and still the filtered aggregate."""
+    from tp_plugin.data.types import BevGrid
+    from tp_plugin.models import inputs
+    from tp_plugin.models.pillars import in_range_mask
+
+    rng = np.random.default_rng(3)
+    pts = np.c_[rng.uniform(-150, 150, (5000, 3)), rng.uniform(0, 1, 5000)].astype(np.float32)
+    key = Scan(pts, 1.0, pose_from_xy_yaw(0.0, 0.0, 0.0))
+    for grid, far in ((BevGrid(z_range=(-np.inf, np.inf)), 0.0), (BevGrid(), 3e5)):
+        past = Scan(pts + np.float32(far), 0.9, pose_from_xy_yaw(-far, -far, 0.2))
+        assert inputs._may_land_in(past.points, np.eye(4) if far == 0 else np.diag([1.0, 1, 1, 1]) @
+                                   inputs.relative_transform(key.pose, past.pose), grid).all()
+        full = aggregate_scans(key, [past], 2)
+        np.testing.assert_array_equal(inputs.aggregate_in_range(key, [past], 2, True, grid),
+                                      full[in_range_mask(full, grid)])

@@ -43,12 +43,13 @@ def oracle_nms(boxes: Boxes, iou_threshold: float) -> list[int]:
     return kept
 
 
+@pytest.mark.parametrize("n", [120, 300])  # the all-pairs path (n <= SMALL_SET) and the grid path
 @pytest.mark.parametrize(("seed", "threshold"), [(0, 0.1), (1, 0.3), (2, 0.5), (3, 0.7)])
-def test_matches_shapely_oracle(seed: int, threshold: float) -> None:
-    boxes = clustered_boxes(np.random.default_rng(seed), 300)
+def test_matches_shapely_oracle(seed: int, threshold: float, n: int) -> None:
+    boxes = clustered_boxes(np.random.default_rng(seed), n)
     kept = rotated_nms(boxes, threshold, top_k=None, pre_top_k=None)
     expected = oracle_nms(boxes, threshold)
-    assert 10 < len(expected) < 290  # suppression actually happens
+    assert 5 < len(expected) < n - 5  # suppression actually happens
     assert kept.tolist() == expected
 
 

@@ -132,3 +132,31 @@ def test_large_multiclass_set_matches_shapely() -> None:
     kept = rotated_nms(boxes, 0.2, top_k=None, pre_top_k=None)
     assert 100 < len(expected) < 1400
     assert kept.tolist() == expected
+
+
+@pytest.mark.parametrize("kind", ["blobs", "ties_and_duplicates", "aligned_lattice", "degenerate"])
+@pytest.mark.parametrize("threshold", THRESHOLDS)
+def test_all_pairs_path_equals_the_plain_greedy(kind: str, threshold: float) -> None:
+    """nms_all_pairs (rotated_nms's path for small sets) on one class gives the plain greedy's result."""
+    bev, score = box_set(kind)
+    kept = nms.nms_all_pairs(bev, score, np.zeros(len(bev), np.int64), threshold)
+    assert kept.tolist() == plain_greedy(kind, threshold).tolist()
+
+
+@pytest.mark.parametrize("kind", ["blobs", "ties_and_duplicates", "degenerate"])
+def test_small_sets_take_the_all_pairs_path_with_the_same_result(kind: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """rotated_nms on 3 classes: the all-pairs path (up to SMALL_SET boxes) and the per-class grid path agree."""
+    rng = np.random.default_rng(5)
+    bev, score = box_set(kind)
+    bev, score = bev[:nms.SMALL_SET], score[:nms.SMALL_SET]
+    boxes = Boxes(np.column_stack([bev[:, :2], np.zeros(len(bev))]), np.column_stack([bev[:, 2:4], np.ones(len(bev))]),
+                  bev[:, 4], rng.integers(0, 3, len(bev)), score=score)
+    calls: list[int] = []
+    monkeypatch.setattr(nms, "nms_bev", lambda *a: calls.append(1) or nms_bev(*a))
+    small = rotated_nms(boxes, 0.2, top_k=None, pre_top_k=None)
+    assert calls == []  # the grid path was not taken
+    monkeypatch.setattr(nms, "SMALL_SET", 0)
+    grid = rotated_nms(boxes, 0.2, top_k=None, pre_top_k=None)
+    assert len(calls) == 3 and small.tolist() == grid.tolist()
+    assert 20 < len(small) < len(bev) - 20
+    assert rotated_nms(boxes, 0.2, top_k=7, pre_top_k=None).tolist() == small[:7].tolist()

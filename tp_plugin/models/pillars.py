@@ -129,7 +129,7 @@ def match_point_count(
             keep = np.sort(rng.choice(n, size=n_points, replace=False))
         else:
             keep = (np.arange(n_points, dtype=np.int64) * n) // n_points
-        return np.ascontiguousarray(points[keep], dtype=np.float32), np.ones(n_points, dtype=bool)
+        return np.ascontiguousarray(points.take(keep, axis=0), dtype=np.float32), np.ones(n_points, dtype=bool)
     out = np.zeros((n_points, points.shape[1]), dtype=np.float32)
     out[:n] = points
     mask = np.zeros(n_points, dtype=bool)
@@ -145,19 +145,23 @@ def prepare_points(
     training: bool = False,
     rng: np.random.Generator | None = None,
     mode: SubsampleMode = "random",
+    in_range: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Raw cloud (N, >=point_dims) -> (points (n_points, point_dims) float32, mask (n_points,) bool).
 
     Range and finiteness filter, then N_t matching (`mode`, see match_point_count). Columns beyond
-    `point_dims` are dropped.
+    `point_dims` are dropped. `in_range` says the cloud is already filtered (`inputs.aggregate_in_range`,
+    `in_range_mask`): the filter is skipped, with the same result.
     """
     cloud = check_cloud(points, point_dims)
+    if in_range:
+        return match_point_count(cloud, n_points, training, rng, mode)
     index = np.flatnonzero(in_range_mask(cloud, grid))
     if not training and mode == "random" and len(index) > n_points > 0:
         # match_point_count's evaluation stride, taken through the kept indices (no filtered copy first)
         chosen = index[(np.arange(n_points, dtype=np.int64) * len(index)) // n_points]
-        return np.ascontiguousarray(cloud[chosen], dtype=np.float32), np.ones(n_points, dtype=bool)
-    return match_point_count(cloud[index], n_points, training, rng, mode)
+        return cloud.take(chosen, axis=0), np.ones(n_points, dtype=bool)  # take: 7x an index on rows
+    return match_point_count(cloud.take(index, axis=0), n_points, training, rng, mode)
 
 
 def collate(samples: Sequence[tuple[np.ndarray, np.ndarray]]) -> tuple[torch.Tensor, torch.Tensor]:

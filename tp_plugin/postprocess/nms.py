@@ -12,6 +12,11 @@ rotated_iou_pairs, computed with far fewer clippings:
   block's kept boxes to later boxes, so the many duplicates that an early box suppresses never
   look for their own neighbours;
 - a pair is only clipped where its cheap iou_bounds leave the threshold between them.
+
+A frame's boxes at a display threshold are few (tens to a few hundred cells over all classes), where the
+grid and the per-class calls cost more than the pairs: up to `SMALL_SET` boxes, `rotated_nms` tests every
+same-class pair with the same circle test and bounds in one vectorised step for all classes at once, then runs
+the greedy over the overlapping pairs. Both paths give the plain greedy's result (tests/postprocess).
 """
 
 from __future__ import annotations
@@ -19,13 +24,14 @@ from __future__ import annotations
 import numpy as np
 
 from tp_plugin.data.types import Boxes
-from tp_plugin.postprocess.rotated_iou import BoxGrid, bev_boxes, iou_bounds, rotated_iou_pairs
+from tp_plugin.postprocess.rotated_iou import BoxGrid, bev_boxes, circle_radius, iou_bounds, rotated_iou_pairs, touching
 
 _BLOCK = 128  # ranks resolved together: fewer numpy calls vs pairs from boxes the block suppresses
 # A pair is decided by its bounds only when they clear the threshold by this much: far above the
 # rounding of the bounds and the error of the clipping (< 1e-9 against shapely, tests/postprocess),
 # so the decision is the one the clipped IoU would give.
 _BOUND_MARGIN = 1e-5
+SMALL_SET = 256  # rotated_nms: up to this many boxes in all, every same-class pair in one step
 
 
 def nms_bev(bev: np.ndarray, scores: np.ndarray, iou_threshold: float) -> np.ndarray:
@@ -62,6 +68,31 @@ def nms_bev(bev: np.ndarray, scores: np.ndarray, iou_threshold: float) -> np.nda
         kept[lo:hi] = ~suppressed[lo:hi]
         s_prev, d_prev = s[~inner], d[~inner]
     return order[np.nonzero(kept)[0]]
+
+
+def nms_all_pairs(bev: np.ndarray, scores: np.ndarray, labels: np.ndarray, iou_threshold: float) -> np.ndarray:
+    """Class-wise greedy NMS over every same-class pair at once: kept indices by descending score (ties: lower
+    index first), the order rotated_nms merges its classes in. For small sets; memory grows as len(bev) ** 2."""
+    bev = np.asarray(bev, dtype=np.float64).reshape(-1, 5)
+    scores = np.asarray(scores, dtype=np.float64).reshape(-1)
+    labels = np.asarray(labels).reshape(-1)
+    if not len(bev) == len(scores) == len(labels):
+        raise ValueError(f"nms_all_pairs: {len(bev)} boxes, {len(scores)} scores and {len(labels)} labels")
+    if not 0.0 <= iou_threshold <= 1.0:
+        raise ValueError(f"nms_all_pairs: iou_threshold must be in [0, 1], got {iou_threshold}")
+    order = np.argsort(-scores, kind="stable")
+    ranked, ranked_label = bev[order], labels[order]
+    src, dst = np.triu_indices(len(ranked), k=1)  # grouped by ascending src, as _greedy_block needs
+    radius = circle_radius(ranked)
+    near = ranked_label[src] == ranked_label[dst]
+    src, dst = src[near], dst[near]
+    near = touching(ranked[src, 0], ranked[src, 1], radius[src], ranked[dst, 0], ranked[dst, 1], radius[dst])
+    src, dst = src[near], dst[near]
+    suppressed = np.zeros(len(ranked), dtype=bool)
+    if len(src):
+        over = _overlaps(ranked[src], ranked[dst], iou_threshold)
+        _greedy_block(suppressed, src[over], dst[over])
+    return order[~suppressed]
 
 
 def _overlaps(a: np.ndarray, b: np.ndarray, iou_threshold: float) -> np.ndarray:
@@ -104,6 +135,9 @@ def rotated_nms(
         if cap is not None and cap < 1:
             raise ValueError(f"rotated_nms: {name} must be >= 1 or None, got {cap}")
     bev = bev_boxes(boxes)
+    if len(bev) <= SMALL_SET and (pre_top_k is None or len(bev) <= pre_top_k):
+        kept_idx = nms_all_pairs(bev, boxes.score, boxes.label, iou_threshold)
+        return kept_idx if top_k is None else kept_idx[:top_k]
     kept = []
     for label in np.unique(boxes.label):
         idx = np.nonzero(boxes.label == label)[0]

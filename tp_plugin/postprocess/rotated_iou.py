@@ -162,7 +162,7 @@ class BoxGrid:
     def __init__(self, boxes: np.ndarray, queries: np.ndarray | None = None) -> None:
         self.boxes = _as_bev(boxes)
         self.queries = self.boxes if queries is None else _as_bev(queries)
-        self.radius, self.query_radius = _radius(self.boxes), _radius(self.queries)
+        self.radius, self.query_radius = circle_radius(self.boxes), circle_radius(self.queries)
         centres = np.concatenate([self.boxes[:, :2], self.queries[:, :2]])
         reach = self.radius.max(initial=0.0) + self.query_radius.max(initial=0.0)
         cell = (reach + _EPS) * (1.0 + 1e-6) + 1e-9  # the margin covers rounding in centre / cell
@@ -217,18 +217,18 @@ class BoxGrid:
             if later_alive is not None:
                 wanted = later_alive[j] if packed else (j > q) & later_alive[j]  # packed: j > q already
                 q, j = q[wanted], j[wanted]
-            hit = _touching(*(v[q] for v in self._q), *(v[j] for v in self._b))
+            hit = touching(*(v[q] for v in self._q), *(v[j] for v in self._b))
             found_q.append(q[hit])
             found_j.append(j[hit])
         return np.concatenate(found_q), np.concatenate(found_j)
 
 
-def _radius(bev: np.ndarray) -> np.ndarray:
+def circle_radius(bev: np.ndarray) -> np.ndarray:
     return 0.5 * np.hypot(bev[:, 2], bev[:, 3])
 
 
-def _touching(xa: np.ndarray, ya: np.ndarray, ra: np.ndarray, xb: np.ndarray, yb: np.ndarray,
-              rb: np.ndarray) -> np.ndarray:
+def touching(xa: np.ndarray, ya: np.ndarray, ra: np.ndarray, xb: np.ndarray, yb: np.ndarray,
+             rb: np.ndarray) -> np.ndarray:
     """The circle test of candidate_pairs; the same numbers whichever box comes first."""
     dx = xa - xb
     dy = ya - yb

@@ -130,12 +130,16 @@ class StreamingDetector:
     # ----------------------------------------------------------------------------------------
     def encoder_inputs(self, scan: Scan) -> tuple[np.ndarray, np.ndarray]:
         """(points (1, N_t, D), mask (1, N_t)) of the scan (with the kept past scans for multi-frame models)."""
-        from tp_plugin.models.inputs import frame_points
+        from tp_plugin.models.inputs import aggregate_in_range, frame_points
         from tp_plugin.models.pillars import prepare_points
 
-        past = list(self._past)[: self.input_scans - 1] if self.input_scans > 1 else []
-        cloud = frame_points(Frame(key=scan, past=past), self.input_scans, self.time_lag)
-        points, mask = prepare_points(cloud, self.grid, self.n_points, self.point_dims, training=False)
+        if self.input_scans == 1 and not self.time_lag:
+            cloud, in_range = frame_points(Frame(key=scan), 1, False), False
+        else:  # filtered while aggregating: only the past points that can land in the grid are moved
+            past = list(self._past)[: self.input_scans - 1]
+            cloud, in_range = aggregate_in_range(scan, past, self.input_scans, self.time_lag, self.grid), True
+        points, mask = prepare_points(cloud, self.grid, self.n_points, self.point_dims, training=False,
+                                      in_range=in_range)
         return points[None], mask[None]
 
     def motion_input(self, relative: np.ndarray) -> tuple[str, np.ndarray]:

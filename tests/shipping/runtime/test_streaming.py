@@ -88,6 +88,25 @@ def test_past_scan_window_follows_the_stream(exported, scans):
     assert len(np.unique(np.round(out["points"][0, out["mask"][0], 4], 3))) == 2
 
 
+def test_aggregated_inputs_equal_the_reference_path(exported, scans):
+    """mf_pointpillars: the runtime's filtered aggregation (aggregate_in_range) gives, scan by scan, the very
+    encoder inputs of frame_points + prepare_points (the data loaders' and the torch model's path)."""
+    from tp_plugin.data.types import Frame
+    from tp_plugin.models.inputs import frame_points
+    from tp_plugin.models.pillars import prepare_points
+
+    _, folder = exported("mf_pointpillars")
+    detector = StreamingDetector(folder, threads=1)
+    for k, scan in enumerate(scans):
+        past = [scans[j] for j in range(k - 1, max(k - 3, -1), -1)]
+        cloud = frame_points(Frame(key=scan, past=past), 3, True)
+        points, mask = prepare_points(cloud, detector.grid, detector.n_points, detector.point_dims)
+        out = detector.infer(scan)
+        np.testing.assert_array_equal(out["points"][0], points)
+        np.testing.assert_array_equal(out["mask"][0], mask)
+        assert 0 < mask.sum() < len(cloud)  # some points filtered, some kept
+
+
 def test_state_changes_the_output(builtin_model, exported, scans):
     """The carried state matters: the same scan after a history differs from the same scan after a reset."""
     model, folder = exported(builtin_model)

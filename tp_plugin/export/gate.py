@@ -99,6 +99,7 @@ def runtime_spec(model: DetectorModule) -> RuntimeSpec:
         memory_grid=stateful.memory_grid if stateful is not None else None,
         window=int(model.num_scans) if window else None,
         motion_gates=host_gates(model) if recurrent else None,
+        subsample=getattr(model, "subsample", "random"),
     )
 
 

@@ -38,6 +38,7 @@ from pydantic import (
 
 from tp_plugin.data.types import BevGrid
 from tp_plugin.models.host_gates import HostGates
+from tp_plugin.models.sampling import SubsampleMode
 
 MANIFEST_NAME = "manifest.json"
 FORMAT: Final = "tp-plugin-export"
@@ -223,6 +224,9 @@ class RuntimeSpec(_Strict):
     window: PositiveInt | None = None
     motion_gates: HostGates | None = None
     """Present when dense.onnx takes ``motion_gates``: what the host computes them from (host_gates.py)."""
+    subsample: SubsampleMode = "random"
+    """How a cloud above N_t is thinned, as the model evaluates (`prepare_points`' mode). Folders written before
+    the key existed were run with "random", the only mode the runtime had."""
 
     @model_validator(mode="after")
     def _state_fields(self) -> RuntimeSpec:

@@ -120,3 +120,31 @@ def test_state_changes_the_output(builtin_model, exported, scans):
         assert change > 1e-3  # hidden state or past-scan window
     else:
         assert change == 0.0  # single scan, no memory: a reset changes nothing
+
+
+def test_the_runtime_thins_as_the_model_evaluates(tmp_path, scans):
+    """A model trained with subsample 'range_aware': its manifest says so and the runtime thins a cloud above N_t
+    as the model's own `prepare` does in evaluation (the runtime used the even stride for every model before)."""
+    import torch
+
+    from tp_plugin.data.types import Frame
+    from tp_plugin.export import export
+    from tp_plugin.export.manifest import load_manifest
+    from tp_plugin.models.pillars import prepare_points
+    from tp_plugin.registries import MODELS
+
+    from ..conftest import spread_weights
+
+    torch.manual_seed(0)
+    config = {**MODELS.preset_config("pointpillars", "tiny"), "n_points": 2048, "subsample": "range_aware"}
+    model = spread_weights(MODELS.build(config).eval())
+    export(model, tmp_path / "ra", preset="tiny")
+    assert load_manifest(tmp_path / "ra").runtime.subsample == "range_aware"
+    detector = StreamingDetector(tmp_path / "ra", threads=1)
+    for scan in scans[:2]:
+        expected = model.prepare([Frame(key=scan)])
+        out = detector.infer(scan)
+        assert out["mask"].all()  # more points in range than N_t: thinned
+        np.testing.assert_array_equal(out["points"], expected.points.numpy())
+        stride, _ = prepare_points(scan.points, detector.grid, 2048, 4, mode="random")
+        assert not np.array_equal(stride, out["points"][0])  # the two modes do differ on this scan

@@ -58,10 +58,10 @@ def in_range_mask(points: np.ndarray, grid: BevGrid) -> np.ndarray:
     bounds = (*grid.x_range, *grid.y_range, *grid.z_range)
     first = 3 if all(math.isfinite(b) for b in bounds) else 0
     keep = np.isfinite(points[:, first:]).all(axis=1)
-    with np.errstate(invalid="ignore"):
-        keep &= (x >= grid.x_range[0]) & (x < grid.x_range[1])
-        keep &= (y >= grid.y_range[0]) & (y < grid.y_range[1])
-        keep &= (z >= grid.z_range[0]) & (z < grid.z_range[1])
+    with np.errstate(invalid="ignore"):  # one comparison at a time, each ANDed in place: no temporaries
+        for column, (lo, hi) in ((x, grid.x_range), (y, grid.y_range), (z, grid.z_range)):
+            keep &= column >= lo
+            keep &= column < hi
     return keep
 
 

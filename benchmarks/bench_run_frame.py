@@ -60,7 +60,8 @@ def use_reference_host_path(det: Any) -> None:
     def encoder_inputs(scan: Any) -> tuple[Any, Any]:
         past = list(det._past)[: det.input_scans - 1] if det.input_scans > 1 else []
         cloud = frame_points(Frame(key=scan, past=past), det.input_scans, det.time_lag)
-        points, mask = prepare_points(cloud, det.grid, det.n_points, det.point_dims, training=False)
+        points, mask = prepare_points(cloud, det.grid, det.n_points, det.point_dims, training=False,
+                                      mode=det.manifest.subsample)
         return points[None], mask[None]
 
     def ego_map(relative: Any) -> Any:

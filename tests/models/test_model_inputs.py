@@ -108,8 +108,29 @@ def test_aggregate_in_range_without_a_bound_moves_every_point() -> None:
     key = Scan(pts, 1.0, pose_from_xy_yaw(0.0, 0.0, 0.0))
     for grid, far in ((BevGrid(z_range=(-np.inf, np.inf)), 0.0), (BevGrid(), 3e5)):
         past = Scan(pts + np.float32(far), 0.9, pose_from_xy_yaw(-far, -far, 0.2))
-        assert inputs._may_land_in(past.points, np.eye(4) if far == 0 else np.diag([1.0, 1, 1, 1]) @
-                                   inputs.relative_transform(key.pose, past.pose), grid).all()
+        assert inputs._may_land_in(past.points, inputs.relative_transform(key.pose, past.pose), grid).all()
         full = aggregate_scans(key, [past], 2)
         np.testing.assert_array_equal(inputs.aggregate_in_range(key, [past], 2, True, grid),
                                       full[in_range_mask(full, grid)])
+
+
+def test_aggregate_in_range_edge_moves_and_lags() -> None:
+    """A move that is not rigid gets no bound (the margin assumes distances are kept), and a time lag that
+    overflows float32 drops its scan, as the range mask drops its inf rows: both still the filtered aggregate."""
+    from tp_plugin.data.types import BevGrid
+    from tp_plugin.models import inputs
+    from tp_plugin.models.pillars import in_range_mask
+
+    rng = np.random.default_rng(4)
+    grid = BevGrid()
+    pts = np.c_[rng.uniform(-150, 150, (4000, 3)), rng.uniform(0, 1, 4000)].astype(np.float32)
+    sheared = np.eye(4)
+    sheared[0, 1] = 0.5  # x' = x + 0.5 y
+    assert inputs._may_land_in(pts, sheared, grid).all()
+    key = Scan(pts, 1e39, np.eye(4))
+    past = Scan(pts, 0.0, pose_from_xy_yaw(1.0, 0.0, 0.0))
+    with np.errstate(over="ignore"):
+        full = aggregate_scans(key, [past], 2)
+    assert np.isinf(full[len(pts):, 4]).all()
+    np.testing.assert_array_equal(inputs.aggregate_in_range(key, [past], 2, True, grid),
+                                  full[in_range_mask(full, grid)])

@@ -225,8 +225,11 @@ class RuntimeSpec(_Strict):
     motion_gates: HostGates | None = None
     """Present when dense.onnx takes ``motion_gates``: what the host computes them from (host_gates.py)."""
     subsample: SubsampleMode = "random"
-    """How a cloud above N_t is thinned, as the model evaluates (`prepare_points`' mode). Folders written before
-    the key existed were run with "random", the only mode the runtime had."""
+    """How a cloud above N_t is thinned, as the model evaluates (`prepare_points`' mode); written only when not
+    "random". The runtime reads it through `Manifest.subsample`, which falls back to the model config's for
+    folders written before the key existed. In `window` mode the runtime thins each scan when it arrives, in its
+    own frame, and moves the kept points later (the model moves the raw past scans, then thins): the past clouds
+    of a `range_aware` window model are thinned about their own origin."""
 
     @model_validator(mode="after")
     def _state_fields(self) -> RuntimeSpec:
@@ -244,8 +247,10 @@ class RuntimeSpec(_Strict):
     @model_serializer(mode="wrap")
     def _drop_absent(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
         data: dict[str, Any] = handler(self)
+        # absent keys are not written, nor the default subsample: a folder reads back as it is on disk
         return {k: v for k, v in data.items()
-                if not (v is None and k in ("state_shape", "memory_grid", "window", "motion_gates"))}
+                if not ((v is None and k in ("state_shape", "memory_grid", "window", "motion_gates"))
+                        or (k, v) == ("subsample", "random"))}
 
 
 class ExportManifest(_Strict):
@@ -288,6 +293,16 @@ class ExportManifest(_Strict):
         if self.untrained and (self.checkpoint is not None or self.weights is not None):
             raise ValueError("untrained weights cannot come with a checkpoint or weights")
         return self
+
+    @property
+    def subsample(self) -> SubsampleMode:
+        """How the runtime thins a cloud above N_t: `runtime.subsample`, or where a folder written before that key
+        says nothing, the model config's `subsample` (those folders were run with the even stride whatever the
+        model's mode; "export again" is not needed for this key)."""
+        if self.runtime.subsample != "random":
+            return self.runtime.subsample
+        mode = (self.config or {}).get("subsample", "random")
+        return "range_aware" if mode == "range_aware" else "random"
 
     @property
     def shipped_files(self) -> tuple[str, ...]:

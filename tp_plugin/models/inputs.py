@@ -84,6 +84,10 @@ def aggregate_in_range(key: Scan, past: Sequence[Scan], num_scans: int, time_lag
             if not np.isfinite(lag) or lag < 0:
                 raise ValueError(f"past scan {k} has timestamp {scan.timestamp}, not older than the key "
                                  f"scan's {key.timestamp}; Frame.past must hold older scans, newest first")
+            with np.errstate(over="ignore"):
+                overflows = time_lag and not np.isfinite(np.float32(lag))
+            if overflows:
+                continue  # the float32 lag column overflows: the range mask would drop every row of this scan
             move = relative_transform(key.pose, scan.pose)
             pts = transform_points(np.compress(_may_land_in(pts, move, grid), pts, axis=0), move)
         pts = np.compress(in_range_mask(pts, grid), pts, axis=0)  # compress: 10x a boolean index on rows
@@ -94,11 +98,15 @@ def aggregate_in_range(key: Scan, past: Sequence[Scan], num_scans: int, time_lag
 
 
 def _may_land_in(points: np.ndarray, move: np.ndarray, grid: BevGrid) -> np.ndarray:
-    """Bool (N,): False only where the moved x or y is surely outside the grid's range (a float32 bound)."""
+    """Bool (N,): False only where the moved x or y is surely outside the grid's range (a float32 bound).
+
+    The bound's margin assumes a rigid move (an orthonormal rotation: a point's distance is kept); any other move
+    gets no bound."""
     t = np.asarray(move, dtype=np.float64)
     bounds = np.array([*grid.x_range, *grid.y_range, *grid.z_range], dtype=np.float64)
     if not (np.isfinite(t).all() and np.isfinite(bounds).all() and np.abs(t[:3, 3]).max() <= PREFILTER_REACH
-            and np.abs(bounds).max() <= PREFILTER_REACH):
+            and np.abs(bounds).max() <= PREFILTER_REACH
+            and np.abs(t[:3, :3].T @ t[:3, :3] - np.eye(3)).max() <= 1e-6):
         return np.ones(len(points), dtype=bool)  # no bound: transform_points and the exact mask decide
     keep = np.ones(len(points), dtype=bool)
     with np.errstate(invalid="ignore", over="ignore"):

@@ -58,7 +58,7 @@ def in_range_mask(points: np.ndarray, grid: BevGrid) -> np.ndarray:
     bounds = (*grid.x_range, *grid.y_range, *grid.z_range)
     first = 3 if all(math.isfinite(b) for b in bounds) else 0
     keep = np.isfinite(points[:, first:]).all(axis=1)
-    with np.errstate(invalid="ignore"):  # one comparison at a time, each ANDed in place: no temporaries
+    with np.errstate(invalid="ignore"):  # one comparison at a time, ANDed in place: no temporary for the &
         for column, (lo, hi) in ((x, grid.x_range), (y, grid.y_range), (z, grid.z_range)):
             keep &= column >= lo
             keep &= column < hi

@@ -139,7 +139,7 @@ class StreamingDetector:
             past = list(self._past)[: self.input_scans - 1]
             cloud, in_range = aggregate_in_range(scan, past, self.input_scans, self.time_lag, self.grid), True
         points, mask = prepare_points(cloud, self.grid, self.n_points, self.point_dims, training=False,
-                                      mode=self.spec.subsample, in_range=in_range)
+                                      mode=self.manifest.subsample, in_range=in_range)
         return points[None], mask[None]
 
     def motion_input(self, relative: np.ndarray) -> tuple[str, np.ndarray]:

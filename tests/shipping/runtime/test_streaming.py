@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
 from tp_plugin.data.types import CLASS_NAMES, Scan
+from tp_plugin.export.manifest import load_manifest
 from tp_plugin.runtime import BreakPolicy, StreamingDetector
 from tp_plugin.runtime.sources import synthetic_sequence
 
@@ -122,6 +125,15 @@ def test_state_changes_the_output(builtin_model, exported, scans):
         assert change == 0.0  # single scan, no memory: a reset changes nothing
 
 
+def test_default_thinning_is_not_written(exported):
+    """An export of a model with the default subsample writes no runtime.subsample (it reads back as on disk)."""
+    _, folder = exported("pointpillars")
+    on_disk = json.loads((folder / "manifest.json").read_text())
+    assert "subsample" not in on_disk["runtime"]
+    manifest = load_manifest(folder)
+    assert manifest.subsample == "random" and manifest.to_json() == on_disk
+
+
 def test_the_runtime_thins_as_the_model_evaluates(tmp_path, scans):
     """A model trained with subsample 'range_aware': its manifest says so and the runtime thins a cloud above N_t
     as the model's own `prepare` does in evaluation (the runtime used the even stride for every model before)."""
@@ -129,7 +141,7 @@ def test_the_runtime_thins_as_the_model_evaluates(tmp_path, scans):
 
     from tp_plugin.data.types import Frame
     from tp_plugin.export import export
-    from tp_plugin.export.manifest import load_manifest
+    from tp_plugin.export.manifest import ExportManifest, canonical_sha256
     from tp_plugin.models.pillars import prepare_points
     from tp_plugin.registries import MODELS
 
@@ -139,7 +151,14 @@ def test_the_runtime_thins_as_the_model_evaluates(tmp_path, scans):
     config = {**MODELS.preset_config("pointpillars", "tiny"), "n_points": 2048, "subsample": "range_aware"}
     model = spread_weights(MODELS.build(config).eval())
     export(model, tmp_path / "ra", preset="tiny")
-    assert load_manifest(tmp_path / "ra").runtime.subsample == "range_aware"
+    on_disk = json.loads((tmp_path / "ra" / "manifest.json").read_text())
+    assert on_disk["runtime"]["subsample"] == "range_aware"
+    assert load_manifest(tmp_path / "ra").subsample == "range_aware"
+    # a folder written before the key existed: the model config's mode, and the manifest reads back as on disk
+    del on_disk["runtime"]["subsample"]
+    on_disk["checksum"] = canonical_sha256(on_disk)
+    old = ExportManifest.from_json(on_disk)
+    assert old.runtime.subsample == "random" and old.subsample == "range_aware" and old.to_json() == on_disk
     detector = StreamingDetector(tmp_path / "ra", threads=1)
     for scan in scans[:2]:
         expected = model.prepare([Frame(key=scan)])

@@ -145,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
         cmd = "python benchmarks/bench_real_scans.py " + shlex.join(argv if argv is not None else sys.argv[1:])
         drive = args.drive.resolve().relative_to(ROOT) if args.drive.resolve().is_relative_to(ROOT) else args.drive
         section = (
-            f"{SECTION}\n\nCommand: `{cmd.strip()}` ({total:.0f} s on this 2-core machine, shared). Each model as "
+            f"{SECTION}\n\nCommand: `{cmd.strip()}` ({total:.0f} s on this 2-core machine). Each model as "
             f"`tp run --weights NAME --scans {drive} --sensor-height {args.sensor_height:g}` runs it: exported "
             f"through the ship gate into a temporary folder, streamed by `tp_plugin.runtime.run_stream` (the state "
             f"carried over the drive). Counted on the model's own output (decode + NMS, no other filter): boxes "

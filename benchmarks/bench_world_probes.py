@@ -325,8 +325,9 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--docs", type=Path, default=ROOT / "docs" / "benchmarks.md", help="the section goes here")
     parser.add_argument("--no-docs", dest="docs", action="store_const", const=None, help="print only")
     parser.add_argument("--note", default="", help="a sentence added to the docs section (e.g. which weights)")
-    parser.add_argument("--section", default=SECTION,
-                        help=f"the docs section's title (default {SECTION!r}; another keeps that one as it is)")
+    parser.add_argument("--section", default=None,
+                        help=f"the docs section's title to write (e.g. {SECTION!r}, the v1 record); without it the "
+                        "tables are printed only, so no run replaces a recorded section by default")
     args = parser.parse_args(argv)
     if args.scenes < 1 or args.depth_scenes < 1 or args.scans_per_frame < 1 or min(args.depths) < 0:
         parser.error("--scenes, --depth-scenes and --scans-per-frame must be >= 1, --depths >= 0")
@@ -372,8 +373,10 @@ def main(argv: list[str] | None = None) -> int:
             t_depth = time.perf_counter() - t1
             print(depth_text, flush=True)
     total = time.perf_counter() - t0
-    if args.docs is not None:
+    if args.docs is not None and args.section is not None:
         write_docs(args, argv, text, depth_text, total, t_probes, t_depth)
+    elif args.docs is not None:
+        print("printed only: name the docs section to write with --section")
     return 0
 
 

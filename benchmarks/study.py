@@ -559,6 +559,14 @@ def training_record(run_dir: Path) -> dict[str, Any]:
 # ship
 # ---------------------------------------------------------------------------------------------
 SHIPPED = {  # weights name -> (variant, model, summary)
+    "pointpillars-lite-120m-synth-v4": ("pointpillars_bg_long", "pointpillars",
+                                        "PointPillars lite-120m, one scan, second synthetic world: v3 trained "
+                                        "11,000 more steps with focal alpha 0.25 and the sparse-box rule after "
+                                        "point thinning"),
+    "mf_pointpillars-lite-120m-synth-v3": ("mf_pointpillars_bg", "mf_pointpillars",
+                                           "MF PointPillars lite-120m, 3 motion-compensated scans, second synthetic "
+                                           "world: from the PointPillars of v4's lineage with its time-lag "
+                                           "column widened in"),
     "pointpillars-lite-120m-synth-v3": ("pointpillars_long", "pointpillars",
                                         "PointPillars lite-120m, one scan, second synthetic world: the v2 weights "
                                         "trained 8,000 more steps with more clutter and empty scenes"),

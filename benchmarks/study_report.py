@@ -26,7 +26,6 @@ from tp_plugin.atomic import write_bytes_atomic, write_text_atomic
 CLASSES = ("Vehicle", "VulnerableVehicle", "Pedestrian")
 BINS = ("0-50", "50-100", "100-inf")
 SECTION = "## Results"
-HZ_FILE = "hz.json"
 
 
 def _runs_of(name: str, run_names: Sequence[str]) -> list[str]:
@@ -253,7 +252,13 @@ def _save(fig: Any, out: Path) -> None:
     write_bytes_atomic(out, buf.getvalue())
 
 
-def measure_hz(root: Path, frames: int = 6, threads: int = 2) -> dict[str, Any]:
+def hz_path(root: Path, archive: Path = ARCHIVE) -> Path:
+    """Where the Hz timings of study folder `root` are kept: beside its run records, in git (run folders go
+    with the machine)."""
+    return archive / f"{root.name}-hz.json"
+
+
+def measure_hz(root: Path, frames: int = 6, threads: int = 2, archive: Path = ARCHIVE) -> dict[str, Any]:
     """Median onnxruntime frame (ms) of the three models at lite-120m and zod-120m (bench_runtime.bench)."""
     from bench_runtime import bench
 
@@ -262,7 +267,7 @@ def measure_hz(root: Path, frames: int = 6, threads: int = 2) -> dict[str, Any]:
         hz[model] = {}
         for preset in ("lite-120m", "zod-120m"):
             hz[model][preset] = bench(model, preset, frames, threads)["ms"]["total"]
-    write_text_atomic(root / HZ_FILE, json.dumps(hz, indent=2) + "\n")
+    write_text_atomic(hz_path(root, archive), json.dumps(hz, indent=2) + "\n")
     return hz
 
 
@@ -274,8 +279,8 @@ def write_report(root: Path, variants: Sequence[Any], docs: Path | None, hz: boo
     if not res:
         print(f"no finished variant under {root} (run `python benchmarks/study.py run` first)")
         return 1
-    timing = measure_hz(root) if hz else (json.loads((root / HZ_FILE).read_text())
-                                          if (root / HZ_FILE).is_file() else {})
+    kept = hz_path(root, archive)
+    timing = measure_hz(root, archive=archive) if hz else (json.loads(kept.read_text()) if kept.is_file() else {})
     blocks = [
         table3(res, labels, timing, lineage),
         table_ood(res, labels, heldout),

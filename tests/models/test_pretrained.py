@@ -31,9 +31,11 @@ from tp_plugin.registries import MODELS, load_builtins
 
 ENTRIES = (("pp-tiny-test-v1", "pointpillars", 0), ("pp-tiny-test-v2", "pointpillars", 1),
            ("tp-tiny-test-v1", "timepillars", 2))
-SHIPPED = {"pointpillars-lite-120m-synth-v3": ("pointpillars", "lite-120m"),
+SHIPPED = {"pointpillars-lite-120m-synth-v4": ("pointpillars", "lite-120m"),
+           "pointpillars-lite-120m-synth-v3": ("pointpillars", "lite-120m"),
            "pointpillars-lite-120m-synth-v2": ("pointpillars", "lite-120m"),
            "pointpillars-lite-120m-synth-v1": ("pointpillars", "lite-120m"),
+           "mf_pointpillars-lite-120m-synth-v3": ("mf_pointpillars", "lite-120m"),
            "mf_pointpillars-lite-120m-synth-v2": ("mf_pointpillars", "lite-120m"),
            "mf_pointpillars-lite-120m-synth-v1": ("mf_pointpillars", "lite-120m"),
            "timepillars-lite-120m-skip-synth-v3": ("timepillars", "lite-120m-skip"),
@@ -247,16 +249,16 @@ def test_the_v1_weights_name_the_world_they_were_trained_on():
 
 
 def test_the_second_world_weights_name_it_less_the_held_out_sensor():
-    """The v2 and v3 weights trained on the default (second) world with one sensor preset left out, the one the study
-    tests them on as the `heldout_sensor` split (benchmarks/study.py, docs/study.md)."""
+    """The v2, v3 and v4 weights trained on the default (second) world with one sensor preset left out, the one the
+    study tests them on as the `heldout_sensor` split (benchmarks/study.py, docs/study.md)."""
     from tp_plugin.registries import DATASETS
 
     default = DATASETS.build(DATASETS.default_config("synthetic")).config
-    second_world = [e for e in list_weights() if e.name.endswith(("-synth-v2", "-synth-v3"))]
+    second_world = [e for e in list_weights() if e.name.endswith(("-synth-v2", "-synth-v3", "-synth-v4"))]
     assert second_world and {e.name for e in second_world} <= set(SHIPPED)
     for entry in second_world:
-        # v3 trains on another mix of the same world (more clutter and empty scenes) and is validated and tested
-        # on the default one: its val_data names the world, as for v2, whose val and train worlds are the same
+        # v3 and later train on another mix of the same world (more clutter and empty scenes) and are validated and
+        # tested on the default one: its val_data names the world, as for v2, whose val and train worlds are the same
         built = DATASETS.build(entry.train_config["val_data"]).config
         trained = DATASETS.build(entry.train_config["train_data"]).config
         assert [k["type"] for k in trained["scenes"]] == [k["type"] for k in built["scenes"]], entry.name

@@ -28,7 +28,7 @@ from typing import Any
 from .errors import CLIError
 
 WEIGHTS = "timepillars-lite-120m-skip-synth-v3"
-BASELINE = "pointpillars-lite-120m-synth-v3"
+BASELINE = "pointpillars-lite-120m-synth-v4"
 TARGET = "orin-dla-trt10"
 SCANS = 3  # each keyframe after its 2 past scans, as the weights were trained and evaluated
 SCORE_FLOOR = 0.05  # scored detections (AP integrates over scores)

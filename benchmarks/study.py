@@ -26,6 +26,7 @@ import json
 import shutil
 import statistics
 import sys
+import tempfile
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -563,10 +564,6 @@ SHIPPED = {  # weights name -> (variant, model, summary)
                                         "PointPillars lite-120m, one scan, second synthetic world: v3 trained "
                                         "11,000 more steps with focal alpha 0.25 and the sparse-box rule after "
                                         "point thinning"),
-    "mf_pointpillars-lite-120m-synth-v3": ("mf_pointpillars_bg", "mf_pointpillars",
-                                           "MF PointPillars lite-120m, 3 motion-compensated scans, second synthetic "
-                                           "world: from the PointPillars of v4's lineage with its time-lag "
-                                           "column widened in"),
     "pointpillars-lite-120m-synth-v3": ("pointpillars_long", "pointpillars",
                                         "PointPillars lite-120m, one scan, second synthetic world: the v2 weights "
                                         "trained 8,000 more steps with more clutter and empty scenes"),
@@ -619,6 +616,7 @@ def ship(root: Path, directory: Path) -> int:
             shutil.copyfile(src, tmp)
             staged.append((tmp, dst))
             fresh[name] = shipped_entry(name, variant, model, summary, root, tmp, entry_for_file)
+            through_the_gate(fresh[name])
         for tmp, dst in staged:
             tmp.replace(dst)
         staged.clear()
@@ -633,6 +631,20 @@ def ship(root: Path, directory: Path) -> int:
     write_index(directory, [kept[n] for n in order if n in kept])
     print(f"[ship] wrote {directory / 'index.json'} ({len(kept)} entries)")
     return 0
+
+
+def through_the_gate(entry: Any) -> None:
+    """SystemExit unless the (staged) weights export through the ship gate for the default target, as `tp run
+    --weights` exports them: lint, the FP32 and FP16 checks. A file the export refuses is not shipped."""
+    from constraints.errors import LintError
+    from tp_plugin.export import ExportFailure, export
+
+    with tempfile.TemporaryDirectory() as tmp:
+        try:
+            export(entry.build(), Path(tmp) / "export", preset=entry.preset, checkpoint=entry.path,
+                   weights=entry.name)
+        except (ExportFailure, LintError) as exc:
+            raise SystemExit(f"[ship] {entry.name}: the export refuses these weights, not shipped: {exc}") from None
 
 
 def test_weights(run_dir: Path) -> str:

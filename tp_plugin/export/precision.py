@@ -24,7 +24,7 @@ import numpy as np
 
 from tp_plugin.data.types import Scan
 
-from .parity import ParityCheck, ParityReport, compare
+from .parity import ROUNDING_FACTOR, ParityCheck, ParityReport, compare
 
 if TYPE_CHECKING:
     from tp_plugin.models.protocol import DetectorModule
@@ -185,6 +185,8 @@ def describe(r: ParityRecord) -> str:
     text = f"{r.precision.upper()} vs {against}: {status}, worst {r.worst_relative:.2e} relative at {r.worst_at}"
     if r.tolerance is not None:
         text += f" (tolerance {r.tolerance:g})"
+        if r.precision == "fp32" and r.passed and r.worst_relative > r.tolerance:
+            text += f", within {ROUNDING_FACTOR:g}x torch FP32's own error against its float64 run"
     if r.worst_score is not None:
         text += f"; score change {r.worst_score:.3f} (tolerance {r.score_tolerance:g})"
     if r.worst_state_drift is not None:

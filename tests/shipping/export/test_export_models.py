@@ -83,6 +83,13 @@ def test_onnxruntime_matches_torch(builtin_model, exported):
         assert "h_new" in outputs
     assert report.passed, report_to_text(report)
     assert report.worst.relative <= 1e-4
+    # A single-pass model's dense outputs are measured against its float64 run, which torch FP32 itself misses
+    # by its rounding; a recurrent model's stay against torch FP32 (its memory computes in float32).
+    heads = [c for c in report.checks if c.output in ("cls_logits", "box")]
+    if is_recurrent(model):
+        assert all(c.rounding is None for c in heads)
+    else:
+        assert all(c.rounding is not None for c in heads) and max(c.rounding for c in heads) > 0
 
 
 def test_parity_uses_fresh_inputs_and_can_fail(builtin_model, exported):
@@ -112,3 +119,21 @@ def test_compare_checks_shapes_and_scales():
     assert compare("case", "box", np.ones(3), np.ones(3) * (1 + 1e-6)).relative < 1e-5
     check = compare("case", "box", np.array([10.0, -20.0]), np.array([10.0, -19.99]))
     assert check.scale == 20.0 and check.relative == pytest.approx(0.01 / 20.0)
+
+
+def test_against_float64_onnxruntime_may_be_as_far_as_twice_torch_fp32():
+    """With the exact (float64) reference, an output passes within the tolerance of it or within twice torch
+    FP32's own distance from it; an error beyond both fails, as does one beyond the tolerance without it."""
+    from tp_plugin.export.parity import ROUNDING_FACTOR, TOLERANCE, compare
+
+    exact = np.array([100.0, -50.0])
+    torch32 = exact + np.array([0.008, 0.0])  # torch FP32 misses the exact result by 8e-5 of the scale
+    close = compare("case", "cls_logits", torch32, exact + np.array([-0.012, 0.0]), exact)
+    assert close.max_abs == pytest.approx(0.012) and close.rounding == pytest.approx(0.008)
+    assert close.relative > TOLERANCE and close.passes(TOLERANCE)  # 0.012 <= 2 x 0.008
+    assert close.allowed(TOLERANCE) == pytest.approx(ROUNDING_FACTOR * 0.008)
+    far = compare("case", "cls_logits", torch32, exact + np.array([0.0, 0.02]), exact)
+    assert not far.passes(TOLERANCE)
+    # against torch FP32 alone the same close output is 0.02 away: 2e-4 of the scale, a fail
+    assert not compare("case", "cls_logits", torch32, exact + np.array([-0.012, 0.0])).passes(TOLERANCE)
+    assert not compare("case", "box", exact, exact + np.inf, exact).passes(TOLERANCE)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from tp_plugin.data.transforms import pose_from_xy_yaw
-from tp_plugin.data.types import Frame, Scan
+from tp_plugin.data.types import BevGrid, Frame, Scan
 from tp_plugin.models.inputs import aggregate_scans, frame_points
 
 
@@ -134,3 +134,37 @@ def test_aggregate_in_range_edge_moves_and_lags() -> None:
     assert np.isinf(full[len(pts):, 4]).all()
     np.testing.assert_array_equal(inputs.aggregate_in_range(key, [past], 2, True, grid),
                                   full[in_range_mask(full, grid)])
+
+
+@pytest.mark.parametrize("rows", [300, 9000])  # both sides of the transposed copy's threshold
+@pytest.mark.parametrize("columns", [4, 5])
+def test_in_range_mask_against_a_loop_over_points(rows: int, columns: int) -> None:
+    """in_range_mask against a per-point loop: float32 comparisons (lo <= v < hi for x, y, z), every column
+    finite; points on, and one float32 step either side of, every bound; NaN and inf in every column; a grid
+    with an infinite z range."""
+    import math
+
+    from tp_plugin.models.pillars import in_range_mask
+
+    rng = np.random.default_rng(rows + columns)
+    for grid in (BevGrid(x_range=(0.3, 51.2), y_range=(-25.6, 25.6), z_range=(-2.0, 4.0), cell_size=0.2),
+                 BevGrid(x_range=(0.3, 1.7), y_range=(-0.7, 0.9), z_range=(-math.inf, math.inf), cell_size=0.1)):
+        pts = rng.uniform(-60, 60, (rows, columns)).astype(np.float32)
+        for c, bounds in enumerate((grid.x_range, grid.y_range, grid.z_range)):
+            for b in bounds:
+                if math.isfinite(b):
+                    v = np.float32(b)
+                    for value in (v, np.nextafter(v, np.float32(np.inf)), np.nextafter(v, np.float32(-np.inf))):
+                        pts[rng.integers(0, rows, rows // 30), c] = value
+        for c in range(columns):
+            for value in (np.nan, np.inf, -np.inf):
+                pts[rng.integers(0, rows, rows // 50), c] = value
+        expected = []
+        for p in pts:
+            ok = all(math.isfinite(float(v)) for v in p)
+            for c, (lo, hi) in enumerate((grid.x_range, grid.y_range, grid.z_range)):
+                ok = ok and np.float32(lo) <= p[c] < np.float32(hi)
+            expected.append(ok)
+        got = in_range_mask(pts, grid)
+        assert got.dtype == bool and 0 < got.sum() < rows
+        np.testing.assert_array_equal(got, np.array(expected))

@@ -156,3 +156,30 @@ def test_pipeline_suppresses_duplicates_in_neighbouring_cells() -> None:
 
     head = SimpleNamespace(cls_logits=cls, box=box)  # any object with these attributes works
     assert len(decode_head(head, grid, 0.5)[0]) == 8
+
+
+def test_decode_equals_torch_softmax_on_random_maps_and_tensors() -> None:
+    """The numpy decode against torch.softmax (float32) and its max over the classes: the same cells, labels and
+    scores (within the float32 rounding of two exp implementations), for numpy maps and torch tensors alike."""
+    rng = np.random.default_rng(11)
+    logits = rng.normal(0.0, 3.0, (2, 4, HEAD_GRID.nx, HEAD_GRID.ny)).astype(np.float32)
+    box = rng.normal(0.0, 1.0, (2, 8, HEAD_GRID.nx, HEAD_GRID.ny)).astype(np.float32)
+    box[:, :2] = 0.0  # every box at its cell's centre, so that the cell can be read back
+    probs = torch.softmax(torch.from_numpy(logits), dim=1)[:, 1:].numpy()
+    top2 = np.sort(probs, axis=1)[:, -2:]
+    c = HEAD_GRID.cell_size
+    for maps in ((logits, box), (torch.from_numpy(logits).requires_grad_(), torch.from_numpy(box))):
+        out = decode_head_maps(*maps, HEAD_GRID, score_threshold=0.3)
+        assert len(out) == 2
+        for b, boxes in enumerate(out):
+            score, label = probs[b].max(axis=0), probs[b].argmax(axis=0)
+            ii = np.floor((boxes.center[:, 0] - HEAD_GRID.x_range[0]) / c).astype(int)
+            jj = np.floor((boxes.center[:, 1] - HEAD_GRID.y_range[0]) / c).astype(int)
+            decoded = set(zip(ii.tolist(), jj.tolist(), strict=True))
+            sure = np.abs(score - 0.3) > 1e-6  # cells on the threshold within rounding may go either way
+            expected = set(zip(*(a.tolist() for a in np.nonzero((score >= 0.3) & sure)), strict=True))
+            assert expected <= decoded <= expected | set(zip(*(a.tolist() for a in np.nonzero(~sure)), strict=True))
+            assert 50 < len(expected) < HEAD_GRID.nx * HEAD_GRID.ny
+            np.testing.assert_allclose(boxes.score, score[ii, jj], rtol=1e-6, atol=0)
+            clear = (top2[b, 1] - top2[b, 0])[ii, jj] > 1e-6  # no tie within rounding between the best two
+            np.testing.assert_array_equal(boxes.label[clear], label[ii, jj][clear])

@@ -160,3 +160,33 @@ def test_small_sets_take_the_all_pairs_path_with_the_same_result(kind: str, monk
     assert len(calls) == 3 and small.tolist() == grid.tolist()
     assert 20 < len(small) < len(bev) - 20
     assert rotated_nms(boxes, 0.2, top_k=7, pre_top_k=None).tolist() == small[:7].tolist()
+
+
+def test_all_pairs_path_clips_only_the_pairs_the_greedy_reads(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Open pairs whose source the greedy suppresses are not clipped (on these blobs 84 of 147 open pairs are;
+    15% on a trained model's frames), and the result is still the plain greedy's."""
+    from tp_plugin.postprocess.rotated_iou import iou_bounds
+
+    bev, score = box_set("blobs")
+    bev, score = bev[:nms.SMALL_SET], score[:nms.SMALL_SET]
+    clipped: list[int] = []
+
+    def counting(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        clipped.append(len(a))
+        return rotated_iou_pairs(a, b)
+
+    monkeypatch.setattr(nms, "rotated_iou_pairs", counting)
+    kept = nms.nms_all_pairs(bev, score, np.zeros(len(bev), np.int64), 0.2)
+    ranked = bev[np.argsort(-score, kind="stable")]
+    src, dst = np.triu_indices(len(ranked), k=1)
+    lower, upper = iou_bounds(ranked[src], ranked[dst])
+    open_pairs = int(((lower <= 0.2 + 1e-5) & (upper > 0.2 - 1e-5)).sum())
+    assert 0 < sum(clipped) < 0.75 * open_pairs, (sum(clipped), open_pairs)
+    iou = np.zeros((len(bev), len(bev)))
+    i, j = np.triu_indices(len(bev), k=1)
+    iou[i, j] = iou[j, i] = rotated_iou_pairs(bev[i], bev[j])
+    expected: list[int] = []
+    for k in np.argsort(-score, kind="stable").tolist():
+        if all(iou[k, m] <= 0.2 for m in expected):
+            expected.append(k)
+    assert kept.tolist() == expected

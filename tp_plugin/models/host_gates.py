@@ -105,24 +105,42 @@ def affine_displacement(spec: HostGates, weights: list[float], motion: np.ndarra
     return a, b[0], b[1]
 
 
-def _stage_gates(spec: HostGates, d: np.ndarray) -> list[np.ndarray]:
-    """The gates (K, H, W) of every stage of one axis from its displacement map d (H, W), in cells."""
+def _stage_gates(spec: HostGates, d: np.ndarray, out: np.ndarray | None = None) -> list[np.ndarray]:
+    """The gates (K, H, W) of every stage of one axis from its displacement map d (H, W), in cells.
+
+    Computed in float64 tap by tap on (H, W) maps; with `out` (the axis' channels, H, W) float32 they are written
+    into it, each value the float64 gate rounded once (as an astype of the float64 gates), and the views are
+    returned. Tap by tap, in place, writing the float32 result once: about a third of the time of the same
+    arithmetic on (K, H, W) temporaries, casting at the end."""
     rest = np.clip(d, -spec.reach, spec.reach)
-    out = []
+    stages = []
+    first = 0
+    tmp = np.empty_like(rest)
     for step, radius in spec.stages:
-        offsets = np.array([(k - radius) * step for k in range(2 * radius + 1)], dtype=np.float64)[:, None, None]
-        r = np.clip(rest, -radius * step, radius * step)[None]
+        taps = 2 * radius + 1
+        gates = np.empty((taps, *d.shape)) if out is None else out[first:first + taps]
+        r = np.clip(rest, -radius * step, radius * step)
         if step == 1:
-            gates = np.maximum(1.0 - np.abs(r - offsets), 0.0)
+            for t in range(taps):
+                np.subtract(r, float((t - radius) * step), out=tmp)
+                np.abs(tmp, out=tmp)
+                np.subtract(1.0, tmp, out=tmp)
+                np.maximum(tmp, 0.0, out=gates[t], casting="same_kind")
         else:
             a = 1.0 / (2 * spec.box_ramp)
             low, high = spec.coarse_low * step / 4, spec.coarse_high * step / 4
-            lower = np.clip((r - (offsets + low) + spec.box_ramp) * a, 0.0, 1.0)
-            upper = np.clip((r - (offsets + high) + spec.box_ramp) * a, 0.0, 1.0)
-            gates = lower - upper
-            rest = rest - (gates * offsets).sum(axis=0)
-        out.append(gates)
-    return out
+            moved = np.zeros_like(rest)
+            for t in range(taps):
+                offset = float((t - radius) * step)
+                lower = np.clip((r - (offset + low) + spec.box_ramp) * a, 0.0, 1.0)
+                upper = np.clip((r - (offset + high) + spec.box_ramp) * a, 0.0, 1.0)
+                np.subtract(lower, upper, out=lower)
+                gates[t] = lower
+                moved += lower * offset  # the taps in order, as a sum over the stage's (K, H, W) gates
+            rest = rest - moved
+        stages.append(gates)
+        first += taps
+    return stages
 
 
 def gate_maps(spec: HostGates, motion: np.ndarray, coord_x: np.ndarray, coord_y: np.ndarray) -> np.ndarray:
@@ -133,8 +151,9 @@ def gate_maps(spec: HostGates, motion: np.ndarray, coord_x: np.ndarray, coord_y:
     """
     cx = np.asarray(coord_x, dtype=np.float64)[:, None]
     cy = np.asarray(coord_y, dtype=np.float64)[None, :]
-    maps = []
-    for weights in (spec.displacement_x, spec.displacement_y):
+    per_axis = sum(2 * r + 1 for _, r in spec.stages)
+    out = np.empty((1, 2 * per_axis, len(cx), cy.shape[1]), dtype=np.float32)
+    for axis, weights in enumerate((spec.displacement_x, spec.displacement_y)):
         a, bx, by = affine_displacement(spec, weights, motion)
-        maps += _stage_gates(spec, a + bx * cx + by * cy)
-    return np.concatenate(maps, axis=0)[None].astype(np.float32)
+        _stage_gates(spec, a + bx * cx + by * cy, out[0, axis * per_axis:(axis + 1) * per_axis])
+    return out

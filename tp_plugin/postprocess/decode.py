@@ -19,8 +19,6 @@ from collections.abc import Iterable, Sequence
 from typing import Any
 
 import numpy as np
-import torch
-import torch.nn.functional as F
 
 from tp_plugin.data.types import CLASS_NAMES, BevGrid, Boxes
 
@@ -45,8 +43,8 @@ def check_local_max_kernel(kernel: int | None) -> int | None:
 
 
 def decode_head_maps(
-    cls_logits: torch.Tensor | np.ndarray,
-    box: torch.Tensor | np.ndarray,
+    cls_logits: Any,
+    box: Any,
     grid: BevGrid,
     score_threshold: float | Sequence[float] = 0.3,
     max_candidates: int | None = None,
@@ -55,33 +53,46 @@ def decode_head_maps(
 ) -> list[Boxes]:
     """Scored Boxes in the ego frame for every batch item.
 
-    grid is the head-output grid (its nx, ny must equal the maps' H, W). max_candidates keeps only
-    the highest-scoring cells per item (after the other filters); min_size raises degenerate extents
-    (a ReLU can output 0) so every box has a positive size, as the metrics require.
-    local_max_kernel k keeps only cells whose best class probability is the maximum of that class's
-    map in the k x k window around them (see the module docstring); None keeps every cell.
+    The maps are numpy arrays (onnxruntime's outputs) or torch tensors (any device; gradients are not
+    followed). grid is the head-output grid (its nx, ny must equal the maps' H, W). max_candidates keeps
+    only the highest-scoring cells per item (after the other filters; ties: the first cell in row-major
+    order); min_size raises degenerate extents (a ReLU can output 0) so every box has a positive size, as
+    the metrics require. local_max_kernel k keeps only cells whose best class probability is the maximum
+    of that class's map in the k x k window around them (see the module docstring); None keeps every cell.
+
+    In numpy, not torch: a frame's maps are small and its kept cells few, where each torch call's fixed
+    cost outweighed its work (1.2 ms a lite-120m frame in 25 calls; docs/benchmarks.md).
     """
-    logits = torch.as_tensor(cls_logits)
-    params = torch.as_tensor(box)
+    logits = _as_array(cls_logits)
+    params = _as_array(box)
     _check_shapes(logits, params, grid)
-    thresholds = score_thresholds(score_threshold, logits.shape[1] - 1)
+    thresholds = np.asarray(score_thresholds(score_threshold, logits.shape[1] - 1), dtype=np.float32)
     check_local_max_kernel(local_max_kernel)
-    with torch.no_grad():
-        probs = torch.softmax(logits.float(), dim=1)[:, 1:]
-        score, label = probs.max(dim=1)  # (B, H, W)
-        thr = torch.tensor(thresholds, dtype=score.dtype, device=score.device)[label]
-        keep = score >= thr
-        if local_max_kernel is not None and local_max_kernel > 1:
-            keep &= _class_local_max(probs, label, local_max_kernel)
-        results = []
-        for b in range(logits.shape[0]):
-            ii, jj = torch.nonzero(keep[b], as_tuple=True)
-            s = score[b, ii, jj]
-            if max_candidates is not None and len(s) > max_candidates:
-                top = torch.topk(s, max_candidates).indices
-                ii, jj, s = ii[top], jj[top], s[top]
-            cells = params[b][:, ii, jj].double()  # (8, K)
-            results.append(_boxes_from_cells(ii, jj, cells, label[b, ii, jj], s, grid, min_size))
+    logits = logits.astype(np.float32, copy=False)
+    # The softmax over the class axis, as torch.softmax computes it: exp(l - max) / sum.
+    e = np.exp(logits - logits.max(axis=1, keepdims=True))
+    total = e.sum(axis=1)  # (B, H, W)
+    foreground = e[:, 1:]
+    # The best class per cell, the first one on a tie (as torch.max), by a loop over the few classes with
+    # whole-map operations: a tenth of np.argmax over the class axis on a lite-120m map.
+    best = foreground.max(axis=1)
+    label = np.zeros(best.shape, dtype=np.intp)
+    for k in range(foreground.shape[1] - 1, 0, -1):
+        label = np.where(foreground[:, k] == best, k, label)
+    # max_k(e_k) / s equals max_k(e_k / s) exactly (a correctly rounded division is monotone).
+    score = best / total
+    keep = score >= thresholds[label]
+    if local_max_kernel is not None and local_max_kernel > 1:
+        keep &= _class_local_max(foreground / total[:, None], label, local_max_kernel)
+    results = []
+    for b in range(logits.shape[0]):
+        ii, jj = np.nonzero(keep[b])
+        s = score[b, ii, jj]
+        if max_candidates is not None and len(s) > max_candidates:
+            top = np.sort(np.argsort(-s, kind="stable")[:max_candidates])
+            ii, jj, s = ii[top], jj[top], s[top]
+        cells = params[b][:, ii, jj].astype(np.float64)  # (8, K)
+        results.append(_boxes_from_cells(ii, jj, cells, label[b, ii, jj], s, grid, min_size))
     return results
 
 
@@ -92,31 +103,40 @@ def decode_head(output: Any, grid: BevGrid, score_threshold: float | Sequence[fl
                             local_max_kernel=local_max_kernel)
 
 
-def _class_local_max(probs: torch.Tensor, label: torch.Tensor, kernel: int) -> torch.Tensor:
-    """(B, H, W) bool: the cell's probability of its label is the max of that class's k x k window."""
-    pooled = F.max_pool2d(probs, kernel, stride=1, padding=kernel // 2)  # pads with -inf
-    index = label.unsqueeze(1)
-    return (probs.gather(1, index) >= pooled.gather(1, index)).squeeze(1)
+def _as_array(maps: Any) -> np.ndarray:
+    """A numpy view of a map: torch tensors leave the graph and the device (no torch import here)."""
+    if hasattr(maps, "detach"):
+        maps = maps.detach().cpu().numpy()
+    return np.asarray(maps)
 
 
-def _boxes_from_cells(ii: torch.Tensor, jj: torch.Tensor, cells: torch.Tensor, label: torch.Tensor,
-                      score: torch.Tensor, grid: BevGrid, min_size: float) -> Boxes:
+def _class_local_max(probs: np.ndarray, label: np.ndarray, kernel: int) -> np.ndarray:
+    """(B, H, W) bool: the cell's probability of its label is the max of that class's k x k window
+    (the window clipped at the borders)."""
+    r = kernel // 2
+    padded = np.pad(probs, ((0, 0), (0, 0), (r, r), (r, r)), constant_values=-np.inf)
+    pooled = np.lib.stride_tricks.sliding_window_view(padded, (kernel, kernel), axis=(2, 3)).max(axis=(-2, -1))
+    index = label[:, None]
+    return (np.take_along_axis(probs, index, axis=1) >= np.take_along_axis(pooled, index, axis=1))[:, 0]
+
+
+def _boxes_from_cells(ii: np.ndarray, jj: np.ndarray, cells: np.ndarray, label: np.ndarray,
+                      score: np.ndarray, grid: BevGrid, min_size: float) -> Boxes:
     c = grid.cell_size
-    cell_x = grid.x_range[0] + (ii.double() + 0.5) * c
-    cell_y = grid.y_range[0] + (jj.double() + 0.5) * c
-    center = torch.stack([cell_x + cells[0], cell_y + cells[1], cells[2]], dim=1)
-    size = cells[3:6].T.clamp_min(min_size)
-    yaw = torch.atan2(cells[6], cells[7])
+    center = np.empty((len(ii), 3), dtype=np.float64)
+    center[:, 0] = grid.x_range[0] + (ii + 0.5) * c + cells[0]
+    center[:, 1] = grid.y_range[0] + (jj + 0.5) * c + cells[1]
+    center[:, 2] = cells[2]
     return Boxes(
-        center=center.cpu().numpy(),
-        size=size.cpu().numpy(),
-        yaw=yaw.cpu().numpy(),
-        label=label.cpu().numpy().astype(np.int64),
-        score=score.double().cpu().numpy(),
+        center=center,
+        size=np.maximum(cells[3:6].T, min_size),
+        yaw=np.arctan2(cells[6], cells[7]),
+        label=label.astype(np.int64),
+        score=score.astype(np.float64),
     )
 
 
-def _check_shapes(logits: torch.Tensor, params: torch.Tensor, grid: BevGrid) -> None:
+def _check_shapes(logits: np.ndarray, params: np.ndarray, grid: BevGrid) -> None:
     if logits.ndim != 4 or params.ndim != 4:
         raise ValueError(f"head maps must be 4-D (B, C, H, W); got cls_logits {tuple(logits.shape)}, "
                          f"box {tuple(params.shape)}")

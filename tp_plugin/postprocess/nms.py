@@ -82,17 +82,39 @@ def nms_all_pairs(bev: np.ndarray, scores: np.ndarray, labels: np.ndarray, iou_t
         raise ValueError(f"nms_all_pairs: iou_threshold must be in [0, 1], got {iou_threshold}")
     order = np.argsort(-scores, kind="stable")
     ranked, ranked_label = bev[order], labels[order]
-    src, dst = np.triu_indices(len(ranked), k=1)  # grouped by ascending src, as _greedy_block needs
-    radius = circle_radius(ranked)
-    near = ranked_label[src] == ranked_label[dst]
-    src, dst = src[near], dst[near]
-    near = touching(ranked[src, 0], ranked[src, 1], radius[src], ranked[dst, 0], ranked[dst, 1], radius[dst])
-    src, dst = src[near], dst[near]
+    # Every pair at once as (N, N) maps, then the upper triangle: pairs grouped by ascending src, as
+    # _greedy_block needs (cheaper than gathering the N (N - 1) / 2 pairs' values first)
+    x, y, radius = ranked[:, 0], ranked[:, 1], circle_radius(ranked)
+    near = ranked_label[:, None] == ranked_label[None, :]
+    near &= touching(x[:, None], y[:, None], radius[:, None], x[None, :], y[None, :], radius[None, :])
+    src, dst = np.nonzero(np.triu(near, k=1))
     suppressed = np.zeros(len(ranked), dtype=bool)
     if len(src):
-        over = _overlaps(ranked[src], ranked[dst], iou_threshold)
-        _greedy_block(suppressed, src[over], dst[over])
+        _greedy_clipping_where_read(suppressed, src, dst, ranked[src], ranked[dst], iou_threshold)
     return order[~suppressed]
+
+
+def _greedy_clipping_where_read(suppressed: np.ndarray, src: np.ndarray, dst: np.ndarray, a: np.ndarray,
+                                b: np.ndarray, iou_threshold: float) -> None:
+    """The greedy over the pairs (src < dst, grouped by ascending src) with boxes a, b, clipping only the pairs
+    whose bounds leave the threshold open *and* whose source the greedy keeps: a suppressed box's pairs are never
+    read (85% of the open pairs of a trained model's frame at the display threshold).
+
+    An open pair counts as overlapping until it is clipped; the greedy runs again after each round of clipping,
+    until every open pair of a kept source is exact. The last run then reads exact values only, box by box in rank
+    order (a box's fate depends only on the pairs of the kept boxes before it), so it is the plain greedy's."""
+    lower, upper = iou_bounds(a, b)
+    over = lower > iou_threshold + _BOUND_MARGIN
+    unknown = ~over & (upper > iou_threshold - _BOUND_MARGIN)
+    over |= unknown
+    while True:
+        suppressed[:] = False
+        _greedy_block(suppressed, src[over], dst[over])
+        read = unknown & ~suppressed[src]
+        if not read.any():
+            return
+        over[read] = rotated_iou_pairs(a[read], b[read]) > iou_threshold
+        unknown[read] = False
 
 
 def _overlaps(a: np.ndarray, b: np.ndarray, iou_threshold: float) -> np.ndarray:

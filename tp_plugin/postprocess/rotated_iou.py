@@ -18,7 +18,12 @@ import numpy as np
 from tp_plugin.data.types import Boxes
 
 _EPS = 1e-9
-_CHUNK = 32768  # pairs per vectorised block: bounds the (chunk, 24, 2) scratch arrays to ~10 MB
+_CHUNK = 32768  # pairs per vectorised block: bounds the (chunk, 24) scratch arrays to ~6 MB each
+_CANDIDATES = 24  # vertex candidates of a pair's intersection: 4 + 4 corners, 16 edge crossings
+_SIGN_L = np.array([1.0, -1.0, -1.0, 1.0])  # corner k = centre + SIGN_L[k] l/2 (heading) + SIGN_W[k] w/2 (across)
+_SIGN_W = np.array([1.0, 1.0, -1.0, -1.0])
+_NEXT = np.array([1, 2, 3, 0])  # the corner after each, counter-clockwise
+_NEXT24 = np.r_[1:_CANDIDATES, 0]
 
 
 def bev_boxes(boxes: Boxes) -> np.ndarray:
@@ -29,14 +34,7 @@ def bev_boxes(boxes: Boxes) -> np.ndarray:
 
 def box_corners(bev: np.ndarray) -> np.ndarray:
     """Corners (M, 4, 2) of BEV boxes (M, 5), counter-clockwise starting at front-left."""
-    bev = _as_bev(bev)
-    cos, sin = np.cos(bev[:, 4]), np.sin(bev[:, 4])
-    half_l, half_w = bev[:, 2] / 2.0, bev[:, 3] / 2.0
-    local = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])  # (4, 2) sign pattern
-    lx = local[None, :, 0] * half_l[:, None]
-    ly = local[None, :, 1] * half_w[:, None]
-    x = bev[:, None, 0] + lx * cos[:, None] - ly * sin[:, None]
-    y = bev[:, None, 1] + lx * sin[:, None] + ly * cos[:, None]
+    x, y, _, _ = _corners_xy(_as_bev(bev))
     return np.stack([x, y], axis=-1)
 
 
@@ -243,54 +241,70 @@ def _as_bev(boxes: np.ndarray) -> np.ndarray:
     return arr
 
 
-def _inside(points: np.ndarray, rect: np.ndarray) -> np.ndarray:
-    """Whether points (K, P, 2) lie in (or on the border of) rectangles (K, 5)."""
-    dx = points[..., 0] - rect[:, None, 0]
-    dy = points[..., 1] - rect[:, None, 1]
-    cos, sin = np.cos(rect[:, None, 4]), np.sin(rect[:, None, 4])
-    along = dx * cos + dy * sin
-    across = -dx * sin + dy * cos
+def _corners_xy(bev: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """box_corners as two (K, 4) coordinate planes, with the boxes' cos and sin (K,) for reuse."""
+    cos, sin = np.cos(bev[:, 4]), np.sin(bev[:, 4])
+    lx = (bev[:, 2] / 2.0)[:, None] * _SIGN_L
+    ly = (bev[:, 3] / 2.0)[:, None] * _SIGN_W
+    x = bev[:, None, 0] + lx * cos[:, None] - ly * sin[:, None]
+    y = bev[:, None, 1] + lx * sin[:, None] + ly * cos[:, None]
+    return x, y, cos, sin
+
+
+def _inside(px: np.ndarray, py: np.ndarray, rect: np.ndarray, cos: np.ndarray, sin: np.ndarray) -> np.ndarray:
+    """Whether points (K, P) x 2 lie in (or on the border of) rectangles (K, 5) with headings' cos, sin (K,)."""
+    dx = px - rect[:, None, 0]
+    dy = py - rect[:, None, 1]
+    c, s = cos[:, None], sin[:, None]
+    along = dx * c + dy * s
+    across = -dx * s + dy * c
     tol_l = rect[:, None, 2] / 2.0 * (1.0 + _EPS) + _EPS
     tol_w = rect[:, None, 3] / 2.0 * (1.0 + _EPS) + _EPS
     return (np.abs(along) <= tol_l) & (np.abs(across) <= tol_w)
 
 
-def _edge_crossings(ca: np.ndarray, cb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Crossing points (K, 16, 2) of the 4 edges of ca with the 4 edges of cb, and their validity."""
-    p = ca[:, :, None, :]  # edge starts of a, (K, 4, 1, 2)
-    r = (np.roll(ca, -1, axis=1) - ca)[:, :, None, :]
-    q = cb[:, None, :, :]
-    s = (np.roll(cb, -1, axis=1) - cb)[:, None, :, :]
-    qp = q - p
-    denom = r[..., 0] * s[..., 1] - r[..., 1] * s[..., 0]  # (K, 4, 4)
-    t_num = qp[..., 0] * s[..., 1] - qp[..., 1] * s[..., 0]
-    u_num = qp[..., 0] * r[..., 1] - qp[..., 1] * r[..., 0]
-    scale = np.abs(r[..., 0]) + np.abs(r[..., 1]) + np.abs(s[..., 0]) + np.abs(s[..., 1])
+def _edge_crossings(ax: np.ndarray, ay: np.ndarray, bx: np.ndarray,
+                    by: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Crossing points (K, 16) x 2 of the 4 edges of a with the 4 edges of b (corners (K, 4) x 2), and their
+    validity (K, 16): edge i of a from corner i to corner i + 1 (p + t r), edge j of b (q + u s)."""
+    rx, ry = (ax[:, _NEXT] - ax)[:, :, None], (ay[:, _NEXT] - ay)[:, :, None]  # (K, 4, 1)
+    sx, sy = (bx[:, _NEXT] - bx)[:, None, :], (by[:, _NEXT] - by)[:, None, :]  # (K, 1, 4)
+    px, py = ax[:, :, None], ay[:, :, None]
+    qpx, qpy = bx[:, None, :] - px, by[:, None, :] - py  # (K, 4, 4)
+    denom = rx * sy - ry * sx
+    t_num = qpx * sy - qpy * sx
+    u_num = qpx * ry - qpy * rx
+    scale = (np.abs(rx) + np.abs(ry)) + np.abs(sx) + np.abs(sy)
     ok = np.abs(denom) > 1e-12 * scale * scale
     safe = np.where(ok, denom, 1.0)
     t, u = t_num / safe, u_num / safe
     ok &= (t >= -_EPS) & (t <= 1.0 + _EPS) & (u >= -_EPS) & (u <= 1.0 + _EPS)
-    pts = p + t[..., None] * r  # (K, 4, 4, 2)
-    k = len(ca)
-    return pts.reshape(k, 16, 2), ok.reshape(k, 16)
+    k = len(ax)
+    return (px + t * rx).reshape(k, 16), (py + t * ry).reshape(k, 16), ok.reshape(k, 16)
 
 
 def _intersection_block(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    ca, cb = box_corners(a), box_corners(b)
-    cross_pts, cross_ok = _edge_crossings(ca, cb)
-    pts = np.concatenate([ca, cb, cross_pts], axis=1)  # (K, 24, 2)
-    valid = np.concatenate([_inside(ca, b), _inside(cb, a), cross_ok], axis=1)
+    """Area of a[k] intersected with b[k]: the candidates (4 + 4 corners, 16 crossings) in coordinate planes of
+    (K, 24), sorted by angle around the valid ones' centroid through flat gathers, then the shoelace formula."""
+    ax, ay, a_cos, a_sin = _corners_xy(a)
+    bx, by, b_cos, b_sin = _corners_xy(b)
+    cross_x, cross_y, cross_ok = _edge_crossings(ax, ay, bx, by)
+    px = np.concatenate([ax, bx, cross_x], axis=1)  # (K, 24)
+    py = np.concatenate([ay, by, cross_y], axis=1)
+    valid = np.concatenate([_inside(ax, ay, b, b_cos, b_sin), _inside(bx, by, a, a_cos, a_sin), cross_ok], axis=1)
     count = valid.sum(axis=1)
-    weights = valid.astype(np.float64)
-    centre = (pts * weights[..., None]).sum(axis=1) / np.maximum(count, 1)[:, None]
-    angle = np.arctan2(pts[..., 1] - centre[:, None, 1], pts[..., 0] - centre[:, None, 0])
-    angle = np.where(valid, angle, np.inf)  # invalid candidates sort last
+    n = np.maximum(count, 1)
+    centre_x = np.where(valid, px, 0.0).sum(axis=1) / n
+    centre_y = np.where(valid, py, 0.0).sum(axis=1) / n
+    angle = np.arctan2(py - centre_y[:, None], px - centre_x[:, None])
+    angle[~valid] = np.inf  # invalid candidates sort last
     order = np.argsort(angle, axis=1, kind="stable")
-    pts = np.take_along_axis(pts, order[..., None], axis=1)
-    valid = np.take_along_axis(valid, order, axis=1)
+    order += np.arange(0, order.size, _CANDIDATES)[:, None]  # flat indices: take is far cheaper per row
+    px, py, valid = px.take(order), py.take(order), valid.take(order)
     # Replace invalid tail entries by the first vertex: their shoelace terms then vanish.
-    pts = np.where(valid[..., None], pts, pts[:, :1, :])
-    nxt = np.roll(pts, -1, axis=1)
-    twice_area = (pts[..., 0] * nxt[..., 1] - pts[..., 1] * nxt[..., 0]).sum(axis=1)
+    px = np.where(valid, px, px[:, :1])
+    py = np.where(valid, py, py[:, :1])
+    nx, ny = px[:, _NEXT24], py[:, _NEXT24]
+    twice_area = (px * ny - py * nx).sum(axis=1)
     area = 0.5 * np.abs(twice_area)
     return np.where(count >= 3, area, 0.0)

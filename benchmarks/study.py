@@ -82,6 +82,7 @@ class Variant:
     world: dict[str, Any] = field(default_factory=dict)  # merged into "train_data" only: val and test keep the world
     head_skip: bool = False  # TimePillars: the head reads the backbone's output beside the hidden state
     widen: tuple[str, ...] = ()  # transfer.widen entries besides head_skip's (e.g. MF's time lag column)
+    memory: int | None = None  # TimePillars: memory.hidden_channels (the warped state's width); None: the preset's
 
     def run_name(self, seed: int) -> str:
         return self.name if seed == 0 else f"{self.name}-s{seed}"
@@ -254,6 +255,14 @@ VARIANTS: tuple[Variant, ...] = (
             SKIP_STEPS, 240, init_weights="pointpillars-lite-120m-synth-v3", head_skip=True,
             overrides={"optim": PP_MORE_OPTIM, "cycle": TP_MAIN_CYCLE, "eval": {"every": 1000, "frames": 60,
                                                                                   "past_scans": SCANS - 1}}),
+    # head_skip with a memory of 8 channels instead of 16: TimePillars' graphs at 1.30-1.32x PointPillars' at
+    # lite-120m against 1.45-1.48x (docs/benchmarks.md, "TimePillars with a narrower memory"); the same recipe and
+    # start as timepillars_skip, so their val curves compare step for step (issue 24: adopted only within 0.01
+    # test mAP of the shipped TimePillars)
+    Variant("timepillars_skip_m8", "timepillars", "TimePillars, head on backbone + an 8-channel memory", (),
+            SKIP_STEPS, 240, init_weights="pointpillars-lite-120m-synth-v3", head_skip=True, memory=8,
+            overrides={"optim": PP_MORE_OPTIM, "cycle": TP_MAIN_CYCLE, "eval": {"every": 1000, "frames": 60,
+                                                                                  "past_scans": SCANS - 1}}),
     # head_skip with the memory trained to write (cycle.grad_steps 3: the keyframe's loss reaches the GRU through
     # the two scans before it): with grad_steps 1 the warm-up runs under no_grad and the GRU only learns the update
     # that is best for the one scan it is trained on, and with head_skip the current scan needs no memory at all,
@@ -322,6 +331,11 @@ def timepillars_model(v: Variant) -> dict[str, Any]:
         cfg["motion"]["aux_head"] = v.aux
         if v.start == "nowarp":
             cfg["motion"]["init_cell_size"] = None
+    if v.memory is not None:  # a narrower (or wider) state: the memory, the warp it moves and the head's columns
+        if not (v.head_skip and v.motion == "conv"):
+            raise ValueError(f"{v.name}: memory widths are studied with head_skip and the conv motion")
+        cfg["head"]["in_channels"] += v.memory - cfg["memory"]["hidden_channels"]
+        cfg["memory"]["hidden_channels"] = cfg["motion"]["channels"] = v.memory
     return {"type": "timepillars", **cfg}
 
 

@@ -37,7 +37,7 @@ def resolved(study, name: str, root: Path, seed: int = 0) -> dict:
 def test_every_variant_is_a_valid_train_config(study, tmp_path):
     load_builtins()
     names = [v.name for v in study.VARIANTS]
-    assert len(set(names)) == len(names) == 28
+    assert len(set(names)) == len(names) == 29
     for name in names:
         cfg = resolved(study, name, tmp_path)
         assert cfg["steps"] == study.BY_NAME[name].steps and cfg["train_data"]["split"] == "train"
@@ -151,6 +151,10 @@ def test_timepillars_variants_follow_the_protocol(study, tmp_path):
             ("timepillars_skip", "timepillars_skip_bptt", "timepillars_conv")} == {
         "timepillars_skip": 1, "timepillars_skip_bptt": 3, "timepillars_conv": 1}
     assert resolved(study, "timepillars_c3", tmp_path)["optim"]["lr"] == 0.0005
+    narrow = resolved(study, "timepillars_skip_m8", tmp_path)["model"]  # the state, its warp and the head's columns
+    widths = (narrow["memory"]["hidden_channels"], narrow["motion"]["channels"], narrow["head"]["in_channels"])
+    assert widths == (8, 8, 104)
+    MODELS.validate(narrow)
     assert study.lineage("timepillars_c3")[-3:] == ["timepillars_c1", "timepillars_conv", "timepillars_c3"]
     motion = {n: resolved(study, n, tmp_path)["model"]["motion"] for n in
               ("abl_conv", "abl_conv_noaux", "abl_conv_nowarp", "abl_conv_nowarp_noaux")}

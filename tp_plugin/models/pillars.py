@@ -56,11 +56,11 @@ def in_range_mask(points: np.ndarray, grid: BevGrid) -> np.ndarray:
     copied column by column (its transpose): a comparison over a contiguous column is 10x one over a strided
     column of an (N, 4) cloud, and the copy costs less than the 6 comparisons save (0.58 -> 0.3 ms at 128k).
     """
-    columns = np.ascontiguousarray(points.T) if points.ndim == 2 and len(points) > _COPY_ABOVE else points.T
+    columns = np.ascontiguousarray(points.T) if len(points) > _COPY_ABOVE else points.T
     bounds = (*grid.x_range, *grid.y_range, *grid.z_range)
     first = 3 if all(math.isfinite(b) for b in bounds) else 0
-    keep = np.isfinite(columns[first]) if first < len(columns) else np.ones(len(points), dtype=bool)
-    for column in columns[first + 1:]:
+    keep = np.ones(len(points), dtype=bool)
+    for column in columns[first:]:
         keep &= np.isfinite(column)
     with np.errstate(invalid="ignore"):  # one comparison at a time, ANDed in place: no temporary for the &
         for column, (lo, hi) in zip(columns[:3], (grid.x_range, grid.y_range, grid.z_range), strict=True):

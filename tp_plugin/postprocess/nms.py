@@ -103,9 +103,7 @@ def _greedy_clipping_where_read(suppressed: np.ndarray, src: np.ndarray, dst: np
     An open pair counts as overlapping until it is clipped; the greedy runs again after each round of clipping,
     until every open pair of a kept source is exact. The last run then reads exact values only, box by box in rank
     order (a box's fate depends only on the pairs of the kept boxes before it), so it is the plain greedy's."""
-    lower, upper = iou_bounds(a, b)
-    over = lower > iou_threshold + _BOUND_MARGIN
-    unknown = ~over & (upper > iou_threshold - _BOUND_MARGIN)
+    over, unknown = _bounded(a, b, iou_threshold)
     over |= unknown
     while True:
         suppressed[:] = False
@@ -117,11 +115,16 @@ def _greedy_clipping_where_read(suppressed: np.ndarray, src: np.ndarray, dst: np
         unknown[read] = False
 
 
-def _overlaps(a: np.ndarray, b: np.ndarray, iou_threshold: float) -> np.ndarray:
-    """rotated_iou_pairs(a, b) > iou_threshold, clipping only the pairs the bounds leave open."""
+def _bounded(a: np.ndarray, b: np.ndarray, iou_threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """What iou_bounds decide: the pairs surely over the threshold, and those the bounds leave open."""
     lower, upper = iou_bounds(a, b)
     over = lower > iou_threshold + _BOUND_MARGIN
-    open_ = ~over & (upper > iou_threshold - _BOUND_MARGIN)
+    return over, ~over & (upper > iou_threshold - _BOUND_MARGIN)
+
+
+def _overlaps(a: np.ndarray, b: np.ndarray, iou_threshold: float) -> np.ndarray:
+    """rotated_iou_pairs(a, b) > iou_threshold, clipping only the pairs the bounds leave open."""
+    over, open_ = _bounded(a, b, iou_threshold)
     if open_.any():
         over[open_] = rotated_iou_pairs(a[open_], b[open_]) > iou_threshold
     return over
